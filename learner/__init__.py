@@ -1,0 +1,2 @@
+"""The learner side: replay buffers, HTARADrQ updates, rate limiting, weight
+publication, checkpoints and metrics (see DESIGN.md)."""
