@@ -170,7 +170,8 @@ def corridor(layout_seed: int = 0) -> Scene:
     """Environment B: an indoor floor plan of white walls on a 6 x 5 grid of
     4 m cells. A random spanning tree of the cells forms corridors with turns;
     some tree edges are doors (2.2-2.8 m openings) instead of open corridor,
-    extra doors in about a third of the other walls make loops, and a few 2 x 2 blocks are opened into rooms.
+    doors in about a third of the other walls make loops, and two 2 x 2
+    blocks are opened into rooms.
     """
     rng = np.random.default_rng([0xB, layout_seed])
     cols, rows, cell = 6, 5, 4.0

@@ -105,7 +105,9 @@ class World:
     def _ground_depth(self) -> np.ndarray:
         """Planar depth (m) of the ground z=0 for every pixel of a level camera."""
         cam = self.camera
-        rows = (np.arange(cam.height) + 0.5) / cam.height
+        # TinyRenderer samples each pixel at its integer raster corner and flips
+        # rows, so image row i looks along 1 - 2(i + 1)/H (not the pixel centre).
+        rows = (np.arange(cam.height) + 1.0) / cam.height
         v = math.tan(math.radians(cam.vfov_deg) / 2) * (1.0 - 2.0 * rows)  # up component, fwd = 1
         with np.errstate(divide="ignore"):
             d = np.where(v < 0, self.altitude / -np.minimum(v, -1e-12), np.inf)
@@ -157,8 +159,7 @@ class World:
     def depth(self, x: float, y: float, yaw: float) -> np.ndarray:
         """Metric planar depth (H, W) in metres, at most the far plane."""
         cam = self.camera
-        zbuf = self.render_zbuffer(x, y, yaw)
-        d = cam.far * cam.near / (cam.far - (cam.far - cam.near) * zbuf)
+        d = zbuffer_to_depth(self.render_zbuffer(x, y, yaw), cam.near, cam.far)
         np.minimum(d, self.ground_depth, out=d)
         np.minimum(d, cam.far, out=d)
         return d
@@ -199,6 +200,11 @@ class World:
         zbuf = np.asarray(img[3]).reshape(size, size)
         rgb[zbuf >= 1.0] = (205, 195, 170)  # ground
         return rgb, 2 * half / size
+
+
+def zbuffer_to_depth(zbuf: np.ndarray, near: float, far: float) -> np.ndarray:
+    """TinyRenderer's non-linear z-buffer in [0, 1] -> planar depth in metres."""
+    return far * near / (far - (far - near) * zbuf)
 
 
 def _largest_component(free: np.ndarray) -> np.ndarray:

@@ -1,0 +1,43 @@
+"""Baselines on the real scenes: obstacles matter, and every goal is reachable."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from navctl.common.baselines import GreedyPolicy, make_baseline, run_episodes
+
+
+@pytest.mark.parametrize("key", ["A", "B", "C"])
+def test_greedy_fails_often_and_planner_reaches_the_goal(make_env, key):
+    """Straight at the goal crashes in many episodes of every scene; a planner
+    that knows the map flies the same starts and goals with the real turn rate,
+    so they are reachable."""
+    env = make_env(key)
+    greedy = run_episodes(env, make_baseline("greedy", env), 20, seed=100)
+    assert greedy.collision_rate >= 0.3
+    planner = run_episodes(env, make_baseline("planner", env), 20, seed=100)
+    assert planner.success_rate >= 0.9
+
+
+def test_greedy_succeeds_without_obstacles(make_env):
+    env = make_env("open")
+    result = run_episodes(env, GreedyPolicy(env), 10, seed=0)
+    assert result.success_rate >= 0.9
+
+
+def test_run_episodes_counts_outcomes(make_env):
+    env = make_env("A")
+    result = run_episodes(env, make_baseline("random", env, seed=1), 8, seed=0)
+    assert result.episodes == len(result.outcomes) == 8
+    rates = result.success_rate + result.collision_rate + result.timeout_rate
+    assert rates == pytest.approx(1.0)
+    crashed = result.outcomes.count("crash")
+    assert result.collision_rate == crashed / 8
+    assert (result.mean_collision_steps is None) == (crashed == 0)
+    assert np.isfinite(result.mean_return)
+
+
+def test_unknown_baseline_is_refused(make_env):
+    with pytest.raises(ValueError, match="greedy, random, planner"):
+        make_baseline("oracle", make_env("open"))

@@ -1,0 +1,68 @@
+"""The `navctl` console script as a user types it (real subprocesses)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+NAVCTL = shutil.which("navctl") or str(Path(sys.executable).with_name("navctl"))
+
+
+def navctl(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([NAVCTL, *args], capture_output=True, text=True, timeout=300)
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_env_list_json_names_every_scene():
+    out = json.loads(navctl("env", "list", "--json").stdout)
+    ids = {s["key"]: s["id"] for s in out["scenes"]}
+    assert ids["A"] == "navctl/ObstacleCourse-v0" and ids["B"] == "navctl/Corridor-v0"
+    assert ids["C"] == "navctl/PowerPlant-v0"
+    assert out["defaults"]["height"] == 144 and out["defaults"]["width"] == 256
+    table = navctl("env", "list").stdout
+    assert "PowerPlant" in table and "yaw rate +-60 deg/s" in table
+
+
+def test_env_show_writes_a_png(tmp_path):
+    out = tmp_path / "b.png"
+    navctl("env", "show", "--env", "B", "--out", str(out), "--height", "36", "--width", "64")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 20_000
+
+
+def test_env_rollout_prints_rates_and_writes_json(tmp_path):
+    out = tmp_path / "r.json"
+    proc = navctl("env", "rollout", "--env", "A", "--policy", "greedy", "--episodes", "5",
+                  "--height", "36", "--width", "64", "--json", str(out))
+    assert "success" in proc.stdout and "collision" in proc.stdout
+    r = json.loads(out.read_text())
+    assert r["episodes"] == 5 and r["policy"] == "greedy"
+    assert r["success_rate"] + r["collision_rate"] + r["timeout_rate"] == pytest.approx(1.0)
+
+
+def test_bench_env_writes_figures(tmp_path):
+    out = tmp_path / "bench.json"
+    proc = navctl("bench", "env", "--scenes", "A", "--steps", "30", "--json", str(out))
+    assert "ratio" in proc.stdout
+    report = json.loads(out.read_text())
+    sizes = {(r["height"], r["width"]) for r in report["results"]}
+    assert sizes == {(144, 256), (36, 64)}
+    for r in report["results"]:
+        assert r["env_steps_per_s"] > 0 and r["bare_render_ms"] > 0 and r["overhead_ratio"] > 0.5
+
+
+@pytest.mark.parametrize("args,message", [
+    (("env", "rollout", "--env", "Q", "--episodes", "1"), "unknown scene 'Q'"),
+    (("env", "rollout", "--env", "A", "--policy", "oracle", "--height", "36", "--width", "64"),
+     "unknown baseline policy"),
+])
+def test_bad_arguments_exit_2_with_a_clear_message(args, message):
+    proc = navctl(*args, check=False)
+    assert proc.returncode == 2 and message in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -1,0 +1,297 @@
+"""The environment against hand computations, on real pybullet scenes."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from conftest import custom_scene
+from navctl.common.env import UAVNavEnv
+from navctl.common.scenes import SCENES, Box, Cylinder, build_scene, wall
+from navctl.common.world import Camera, World, zbuffer_to_depth
+
+IDS = ["navctl/ObstacleCourse-v0", "navctl/Corridor-v0", "navctl/PowerPlant-v0"]
+SUBSTEP = 0.125  # m between collision samples at the default speed, dt and substeps
+
+
+def fly(env: UAVNavEnv, action: float, max_steps: int = 200):
+    """Step with a constant action until the episode ends; return the last step."""
+    for _ in range(max_steps):
+        obs, reward, terminated, truncated, info = env.step(np.array([action], np.float32))
+        if terminated or truncated:
+            return obs, reward, terminated, truncated, info
+    raise AssertionError("episode did not end")
+
+
+def first_sample_past(distance: float) -> int:
+    """Env step (1-based) whose collision samples first pass `distance` metres
+    of straight flight from the start."""
+    k = math.floor(distance / SUBSTEP) + 1
+    return math.ceil(k / 4)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_check_env_is_clean(env_id):
+    env = gym.make(env_id, height=36, width=64, render_mode="rgb_array")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    assert [str(w.message) for w in caught] == []
+    env.close()
+
+
+def test_registered_ids_build_their_scene():
+    for spec in SCENES.values():
+        env = gym.make(spec.env_id, height=36, width=64)
+        assert env.unwrapped.scene.key == spec.key
+        obs, _ = env.reset(seed=0)
+        assert obs["depth"].shape == (1, 36, 64) and obs["depth"].dtype == np.float32
+        env.close()
+
+
+def test_default_resolution_is_the_papers(make_env):
+    env = make_env("A", height=144, width=256)
+    obs, _ = env.reset(seed=0)
+    assert obs["depth"].shape == (1, 144, 256)
+    assert env.observation_space["depth"].shape == (1, 144, 256)
+
+
+def test_same_seed_same_episode(make_env):
+    a, b = make_env("C"), make_env("C")
+    actions = np.random.default_rng(3).uniform(-1, 1, (40, 1)).astype(np.float32)
+    runs = []
+    for env in (a, b):
+        obs, info = env.reset(seed=11)
+        trace = [(obs["depth"].copy(), obs["state"].copy(), info["position"])]
+        for act in actions:
+            obs, r, te, tr, info = env.step(act)
+            trace.append((obs["depth"].copy(), obs["state"].copy(), info["position"], r))
+            if te or tr:
+                break
+        runs.append(trace)
+    assert len(runs[0]) == len(runs[1])
+    for x, y in zip(*runs):
+        for u, v in zip(x, y):
+            np.testing.assert_array_equal(u, v)
+    a.reset(seed=12)
+    assert a.start != b.start  # another seed, another start
+
+
+def test_layout_seeds_are_reproducible_and_vary():
+    for key in ("A", "B", "C"):
+        assert build_scene(key, 0) == build_scene(key, 0)
+        assert build_scene(key, 0).obstacles != build_scene(key, 1).obstacles
+
+
+@pytest.mark.parametrize("thickness", [0.2, 0.01])
+def test_flying_into_a_wall_crashes_at_the_right_step(make_env, thickness):
+    face = 4.94  # m ahead of the start; the sphere (r 0.25) touches it past 4.69 m
+    x = face + thickness / 2
+    env = make_env(custom_scene(wall(x, -3, x, 3, 3.0, thickness)))
+    env.reset(seed=0, options={"start": (0, 0), "yaw": 0.0, "goal": (-15, 0)})
+    _, reward, terminated, truncated, info = fly(env, 0.0)
+    assert info["outcome"] == "crash" and reward == -1.0 and terminated and not truncated
+    assert info["step"] == first_sample_past(face - env.cfg.uav_radius) == 10
+    assert info["position"][0] < face  # stopped at the wall, not behind it
+
+
+@pytest.mark.parametrize("offset,crashes", [(0.0, True), (0.2, True), (0.35, False)])
+def test_thin_pole_is_never_skipped(make_env, offset, crashes):
+    """A 2 cm pole on the path, or within the UAV's radius of it, is hit;
+    one just outside is passed."""
+    pole = Cylinder((3.0, offset, 1.5), 0.02, 3.0)
+    env = make_env(custom_scene(pole), max_steps=12)
+    env.reset(seed=0, options={"start": (0, 0), "yaw": 0.0, "goal": (-15, 0)})
+    *_, info = fly(env, 0.0)
+    assert (info["outcome"] == "crash") == crashes
+    if crashes:
+        assert info["step"] == first_sample_past(3.0 - math.sqrt((0.25 + 0.02) ** 2 - offset ** 2))
+
+
+def _turning_path(t: np.ndarray, rate: float, tau: float, speed: float) -> np.ndarray:
+    """Positions at times t of a vehicle starting at the origin heading +x
+    whose yaw rate steps to `rate` through a first-order lag (fine Euler)."""
+    h = 1e-4
+    ts = np.arange(0, t.max() + h, h)
+    yaw = rate * (ts - tau * (1 - np.exp(-ts / tau)))
+    x = np.concatenate([[0], np.cumsum(speed * h * np.cos(yaw[:-1]))])
+    y = np.concatenate([[0], np.cumsum(speed * h * np.sin(yaw[:-1]))])
+    return np.stack([np.interp(t, ts, x), np.interp(t, ts, y)], axis=1)
+
+
+def test_crash_while_turning_at_full_rate(make_env):
+    rate, tau, dt = math.radians(60), 0.2, 0.5
+    pole_xy = _turning_path(np.array([2.2]), rate, tau, 1.0)[0]  # on the circle flown
+    env = make_env(custom_scene(Cylinder((*pole_xy, 1.5), 0.03, 3.0)))
+    env.reset(seed=0, options={"start": (0, 0), "yaw": 0.0, "goal": (-15, 0)})
+    _, reward, terminated, _, info = fly(env, 1.0)
+    samples = _turning_path(np.arange(1, 40) * dt / 4, rate, tau, 1.0)
+    gap = np.hypot(*(samples - pole_xy).T) - (0.25 + 0.03)
+    k = int(np.argmax(gap < 0)) + 1
+    assert abs(gap[k - 1]) > 0.005 and abs(gap[k - 2]) > 0.005  # the expectation is unambiguous
+    assert info["outcome"] == "crash" and reward == -1.0 and terminated
+    assert info["step"] == math.ceil(k / 4)
+
+
+def test_turn_rate_and_lag(make_env):
+    env = make_env(custom_scene())
+    env.reset(seed=0, options={"start": (0, 0), "yaw": 0.0, "goal": (15, 15)})
+    env.step(np.array([1.0], np.float32))
+    tau, dt, rate = 0.2, 0.5, math.radians(60)
+    assert env.yaw == pytest.approx(rate * (dt - tau * (1 - math.exp(-dt / tau))), rel=1e-9)
+    for _ in range(6):
+        env.step(np.array([1.0], np.float32))
+    assert env.omega == pytest.approx(rate, rel=1e-6)  # the lag has settled
+    assert env.y > 0  # positive action turns left (counter-clockwise)
+
+
+def test_arrival_gives_plus_one(make_env):
+    env = make_env(custom_scene())
+    env.reset(seed=0, options={"start": (0, 0), "yaw": 0.0, "goal": (5.06, 0)})
+    _, r, te, tr, info = env.step(np.array([0.0], np.float32))
+    assert r == pytest.approx(0.5) and info["outcome"] == "running"  # d_pre - d_cur
+    _, r, te, tr, info = fly(env, 0.0)
+    assert info["outcome"] == "arrival" and r == 1.0 and te and not tr
+    assert info["step"] == 9  # first sample within 1 m of the goal: x = 4.125 m
+    assert info["distance"] <= env.cfg.arrival_radius
+
+
+def test_timeout_gives_minus_one_and_truncation(make_env):
+    env = make_env(custom_scene(), max_steps=5)
+    env.reset(seed=0, options={"start": (0, 0), "yaw": math.pi / 2, "goal": (15, 0)})
+    _, r, te, tr, info = fly(env, 0.0)
+    assert info["outcome"] == "timeout" and r == -1.0 and tr and not te and info["step"] == 5
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.array([0.0], np.float32))
+
+
+@pytest.mark.parametrize("distance", [1.5, 4.0, 8.0])
+def test_depth_of_a_wall_is_metric(distance):
+    scene = custom_scene(wall(distance + 0.1, -10, distance + 0.1, 10, 3.0, 0.2))
+    world = World(scene, Camera(144, 256), altitude=1.5, uav_radius=0.25)
+    d = world.depth(0.0, 0.0, 0.0)
+    centre = d[62:82, 118:138]  # around the optical axis, above the ground line
+    assert np.all(np.abs(centre - distance) <= 0.02 * distance)
+    world.close()
+
+
+def test_analytic_ground_matches_a_rendered_ground_plane():
+    ground = Box((0, 0, -0.05), (30, 30, 0.05))
+    world = World(custom_scene(ground), Camera(72, 128), altitude=1.5, uav_radius=0.25)
+    cam = world.camera
+    rendered = zbuffer_to_depth(world.render_zbuffer(0.0, 0.0, 0.3), cam.near, cam.far)
+    rows = world.ground_depth[:, 0] < 0.9 * cam.far
+    assert rows.sum() > 20
+    np.testing.assert_allclose(rendered[rows], world.ground_depth[rows], rtol=0.02)
+    world.close()
+
+
+def test_signs_of_yaw_and_beta(make_env):
+    env = make_env(custom_scene())
+    obs, _ = env.reset(seed=0, options={"start": (0, 0), "yaw": 0.0, "goal": (0, 10)})
+    assert obs["state"][1] == pytest.approx(0.0)
+    assert obs["state"][2] == pytest.approx(0.5)  # goal on the left: beta = +90 deg
+    obs, _ = env.reset(seed=0, options={"start": (0, 0), "yaw": 0.0, "goal": (0, -10)})
+    assert obs["state"][2] == pytest.approx(-0.5)
+    obs, _ = env.reset(seed=0, options={"start": (0, 0), "yaw": math.pi / 2, "goal": (10, 0)})
+    assert obs["state"][1] == pytest.approx(0.5) and obs["state"][2] == pytest.approx(-0.5)
+    assert obs["state"][0] == pytest.approx(10 / math.hypot(40, 40), rel=1e-6)
+    # a positive action brings a goal on the left towards dead ahead
+    obs, _ = env.reset(seed=0, options={"start": (0, 0), "yaw": 0.0, "goal": (2, 10)})
+    before = obs["state"][2]
+    obs, *_ = env.step(np.array([1.0], np.float32))
+    assert 0 < obs["state"][2] < before
+
+
+@pytest.mark.parametrize("key", ["A", "B", "C"])
+def test_sampled_starts_and_goals_are_in_free_space(make_env, key):
+    env = make_env(key)
+    hx, hy = env.scene.half
+    for seed in range(30):
+        env.reset(seed=seed)
+        for x, y in (env.start, env.goal):
+            assert abs(x) < hx and abs(y) < hy
+            assert not env.world.collides(x, y, 0.6)  # clear by more than the UAV's radius
+        assert math.dist(env.start, env.goal) >= env.cfg.min_separation
+        assert env.world.ray_free(*env.start, env.yaw, env.cfg.start_view)
+        assert env.turn_free(*env.start, env.yaw, 1) or env.turn_free(*env.start, env.yaw, -1)
+
+
+def test_ray_and_probe_queries_see_obstacles(make_env):
+    env = make_env(custom_scene(wall(2.0, -3, 2.0, 3, 3.0, 0.2)))
+    assert not env.world.ray_free(0, 0, 0.0, 3.0)
+    assert env.world.ray_free(0, 0, math.pi, 3.0)
+    assert env.world.collides(1.8, 0.0) and not env.world.collides(1.0, 0.0)
+    assert env.world.collides(0.0, 0.0, 2.0)  # a probe of 2 m radius reaches the wall
+
+
+def test_render_shows_obstacles_path_start_and_goal(make_env):
+    env = make_env("A", render_mode="rgb_array")
+    env.reset(seed=1)
+    for _ in range(5):
+        env.step(np.array([0.2], np.float32))
+    img = env.render()
+    assert img.shape == (512, 512, 3) and img.dtype == np.uint8
+    colours = {tuple(c) for c in img.reshape(-1, 3)[::7]}
+    assert (30, 160, 60) in colours and (200, 30, 30) in colours and (40, 90, 220) in colours
+    assert len(colours) > 20  # obstacles are shaded, not one flat colour
+    assert make_env("A").render() is None  # no render_mode: nothing drawn
+
+
+@pytest.mark.parametrize("bad,match", [
+    (np.array([np.nan], np.float32), "finite"),
+    (np.array([np.inf], np.float32), "finite"),
+    (np.array([0.1, 0.2], np.float32), "shape"),
+    (np.zeros((1, 1), np.float32), "shape"),
+])
+def test_bad_actions_raise_clear_errors(make_env, bad, match):
+    env = make_env("open")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=match):
+        env.step(bad)
+    env.step(np.array([0.0], np.float32))  # the episode is intact
+
+
+def test_out_of_range_actions_are_clipped(make_env):
+    a, b = make_env("open"), make_env("open")
+    for env, act in ((a, 5.0), (b, 1.0)):
+        env.reset(seed=4)
+        for _ in range(4):
+            env.step(np.array([act], np.float32))
+    assert (a.x, a.y, a.yaw) == (b.x, b.y, b.yaw)
+
+
+def test_bad_scene_and_options_raise(make_env):
+    with pytest.raises(ValueError, match="unknown scene 'Z'.*A \\(ObstacleCourse\\)"):
+        UAVNavEnv("Z")
+    with pytest.raises(TypeError, match="unknown env option"):
+        UAVNavEnv("A", heigth=36)
+    with pytest.raises(ValueError, match="max_range"):
+        UAVNavEnv("A", max_range=50.0)
+    env = make_env(custom_scene(Box((5, 5, 1.5), (1, 1, 1.5))))
+    with pytest.raises(ValueError, match="inside an obstacle"):
+        env.reset(options={"start": (5, 5)})
+    with pytest.raises(ValueError, match="finite"):
+        env.reset(options={"goal": (float("nan"), 0)})
+    with pytest.raises(RuntimeError, match="reset"):
+        make_env("open").step(np.array([0.0], np.float32))
+
+
+def test_sensor_realism_options(make_env):
+    scene = custom_scene(wall(6.1, -10, 6.1, 10, 3.0, 0.2))
+    opts = {"start": (0, 0), "yaw": 0.0, "goal": (-10, 0)}
+    clean = make_env(scene).reset(seed=0, options=opts)[0]["depth"]
+    assert np.allclose(clean[0, 16:20, 28:36], 0.6, atol=0.012)  # 6 m of 10
+    ranged = make_env(scene, max_range=5.0).reset(seed=0, options=opts)[0]["depth"]
+    assert np.all(ranged[0, 16:20, 28:36] == 1.0)  # beyond range reads as max
+    dropped = make_env(scene, depth_dropout=0.3).reset(seed=0, options=opts)[0]["depth"]
+    assert 0.2 < np.mean(dropped == 0.0) < 0.4
+    noisy_a = make_env(scene, depth_noise=0.05).reset(seed=0, options=opts)[0]["depth"]
+    noisy_b = make_env(scene, depth_noise=0.05).reset(seed=0, options=opts)[0]["depth"]
+    assert not np.array_equal(noisy_a, clean) and np.array_equal(noisy_a, noisy_b)
+    assert 0.0 <= noisy_a.min() and noisy_a.max() <= 1.0
