@@ -4,8 +4,10 @@ pybullet's renderer.
 For each scene and image size the env is stepped with uniform random actions
 (resets included, as in training) while every rendered pose is recorded; then
 the bare pybullet depth render (view matrix + getCameraImage) is timed on
-exactly those poses. overhead_ratio = env time / bare render time: 1.0 would
-mean everything that is not rendering is free.
+exactly those poses: the env's per-frame culling (see world.py) followed by
+getCameraImage, which is the render. overhead_ratio = env time / bare render
+time: 1.0 would mean everything that is not rendering is free. For reference
+the same poses are also rendered with every body shown (`unculled_render_ms`).
 """
 
 from __future__ import annotations
@@ -46,16 +48,23 @@ def bench_one(scene: str, height: int, width: int, steps: int, seed: int = 0) ->
                 env.reset()
                 poses.append((env.x, env.y, env.yaw))
         env_s = time.perf_counter() - t0
+        world = env.world
         t0 = time.perf_counter()
         for x, y, yaw in poses:
-            env.world.render_zbuffer(x, y, yaw)
+            world.cull(x, y, yaw)
+            world.render_zbuffer(x, y, yaw)
         render_s = time.perf_counter() - t0
+        world.show_all()
+        t0 = time.perf_counter()
+        for x, y, yaw in poses:
+            world.render_zbuffer(x, y, yaw)
+        unculled_s = time.perf_counter() - t0
     finally:
         env.close()
     row = {"scene": scene, "height": height, "width": width, "steps": steps, "episodes": episodes,
            "renders": len(poses), "env_steps_per_s": steps / env_s,
            "step_ms": 1e3 * env_s / steps, "bare_render_ms": 1e3 * render_s / len(poses),
-           "overhead_ratio": env_s / render_s}
+           "unculled_render_ms": 1e3 * unculled_s / len(poses), "overhead_ratio": env_s / render_s}
     goal = GOAL_STEPS_PER_S.get((scene, height, width))
     row["goal_steps_per_s"] = goal
     row["meets_goals"] = row["overhead_ratio"] <= GOAL_RATIO and (goal is None or row["env_steps_per_s"] >= goal)
@@ -80,12 +89,14 @@ def machine_info() -> dict[str, Any]:
 
 
 def format_table(report: dict[str, Any]) -> str:
-    head = f"{'scene':<6}{'size':>9}{'steps/s':>10}{'step ms':>9}{'render ms':>11}{'ratio':>7}  goals"
+    head = (f"{'scene':<6}{'size':>9}{'steps/s':>10}{'step ms':>9}{'render ms':>11}{'ratio':>7}"
+            f"{'unculled ms':>13}  goals")
     lines = [head, "-" * len(head)]
     for r in report["results"]:
         goal = f">={r['goal_steps_per_s']:.0f}/s, " if r["goal_steps_per_s"] else ""
         lines.append(f"{r['scene']:<6}{r['height']:>4}x{r['width']:<4}{r['env_steps_per_s']:>10.0f}"
-                     f"{r['step_ms']:>9.3f}{r['bare_render_ms']:>11.3f}{r['overhead_ratio']:>7.2f}  "
+                     f"{r['step_ms']:>9.3f}{r['bare_render_ms']:>11.3f}{r['overhead_ratio']:>7.2f}"
+                     f"{r['unculled_render_ms']:>13.3f}  "
                      f"{goal}ratio<={report['goal_overhead_ratio']}: "
                      f"{'met' if r['meets_goals'] else 'NOT met'}")
     return "\n".join(lines)

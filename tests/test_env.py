@@ -180,6 +180,24 @@ def test_depth_of_a_wall_is_metric(distance):
     world.close()
 
 
+@pytest.mark.parametrize("key", ["A", "B", "C"])
+def test_culling_never_changes_the_image(make_env, key):
+    """Hiding bodies outside the view is an optimisation only: the frame is
+    identical to one rendered with every body shown."""
+    env = make_env(key, height=72, width=128)
+    rng = np.random.default_rng(0)
+    hidden = 0
+    for seed in range(12):
+        env.reset(seed=seed)
+        for _ in range(int(rng.integers(0, 8))):
+            if any(env.step(rng.uniform(-1, 1, 1).astype(np.float32))[2:4]):
+                break
+        culled = env.world.depth(env.x, env.y, env.yaw)
+        hidden += int((~env.world._shown).sum())
+        np.testing.assert_array_equal(culled, env.world.depth(env.x, env.y, env.yaw, cull=False))
+    assert hidden > 0  # culling did hide something
+
+
 def test_analytic_ground_matches_a_rendered_ground_plane():
     ground = Box((0, 0, -0.05), (30, 30, 0.05))
     world = World(custom_scene(ground), Camera(72, 128), altitude=1.5, uav_radius=0.25)
