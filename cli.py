@@ -81,21 +81,25 @@ def env_list(as_json: bool = typer.Option(False, "--json", help="print JSON inst
 @env_app.command("show")
 def env_show(env: str = EnvOpt, out: Path = typer.Option(Path("env.png"), "--out", "-o"),
              seed: int = SeedOpt, layout_seed: int = LayoutOpt,
-             steps: int = typer.Option(12, help="greedy steps flown before the picture"),
+             steps: int = typer.Option(12, help="steps flown before the picture"),
+             policy: str = typer.Option("greedy", help="who flies them: greedy, random or planner"),
              height: int = 144, width: int = 256) -> None:
     """Top view and one depth frame, side by side, as a PNG."""
-    from navctl.common.baselines import GreedyPolicy
+    from navctl.common.baselines import make_baseline
     from navctl.common.figures import env_figure
 
     e = _make_env(env, height, width, layout_seed)
     obs, info = e.reset(seed=seed)
-    policy = GreedyPolicy(e)
+    try:
+        pilot = make_baseline(policy, e, seed)
+    except ValueError as err:
+        _fail(str(err))
     for _ in range(steps):
-        obs, _, terminated, truncated, info = e.step(policy.act(obs))
+        obs, _, terminated, truncated, info = e.step(pilot.act(obs))
         if terminated or truncated:
             break
     depth_m = obs["depth"][0] * (e.cfg.max_range or e.cfg.far)
-    title = (f"{e.scene.key}: {e.scene.name} (layout {layout_seed}, episode seed {seed}) - "
+    title = (f"{e.scene.key}: {e.scene.name} (layout {layout_seed}, episode seed {seed}, {policy}) - "
              f"step {info['step']}, {info['outcome']}, {info['distance']:.1f} m to goal")
     env_figure(e.top_view(), depth_m, title, out, e.cfg.max_range or e.cfg.far)
     e.close()
@@ -155,8 +159,8 @@ def demo(out: Path = typer.Option(Path("runs/demo"), "--out"),
             typer.echo(f"{key + ' ' + SCENES[key].name:<18}{name:<8}{r.success_rate:>8.0%}"
                        f"{r.collision_rate:>10.0%}{r.timeout_rate:>8.0%}")
         e.close()
-        env_show(env=key, out=out / f"scene-{key}.png", seed=0, layout_seed=0, steps=12,
-                 height=144, width=256)
+        env_show(env=key, out=out / f"scene-{key}.png", seed=0, layout_seed=0, steps=20,
+                 policy="planner", height=144, width=256)
 
 
 if __name__ == "__main__":

@@ -135,11 +135,13 @@ def obstacle_course(layout_seed: int = 0) -> Scene:
     size = (24.0, 24.0)
     obstacles: list[Primitive] = list(perimeter(size, 3.0, 0.2))
     taken: list[tuple[float, float, float]] = []
-    kinds = ["box"] * 9 + ["low_box"] * 2 + ["cylinder"] * 6 + ["pole"] * 4 + ["wall"] * 4
+    # walls first, so the largest pieces always find room; the rest in random order
+    rest = ["box"] * 9 + ["low_box"] * 2 + ["cylinder"] * 6 + ["pole"] * 4
+    kinds = ["wall"] * 4 + [rest[i] for i in rng.permutation(len(rest))]
     for kind in kinds:
         if kind == "wall":
             length = rng.uniform(3.0, 6.0)
-            xy = place(rng, length / 2, taken, (12.0, 12.0), gap=2.4)
+            xy = place(rng, length / 2, taken, (12.0, 12.0), gap=2.2)
             if xy:
                 yaw = rng.choice([0.0, math.pi / 2]) + rng.uniform(-0.3, 0.3)
                 dx, dy = math.cos(yaw) * length / 2, math.sin(yaw) * length / 2
@@ -148,14 +150,14 @@ def obstacle_course(layout_seed: int = 0) -> Scene:
         elif kind in ("box", "low_box"):
             hx, hy = rng.uniform(0.3, 1.2), rng.uniform(0.3, 1.2)
             height = rng.uniform(2.0, 4.0) if kind == "box" else rng.uniform(0.4, 0.9)
-            xy = place(rng, math.hypot(hx, hy), taken, (12.0, 12.0), gap=2.4)
+            xy = place(rng, math.hypot(hx, hy), taken, (12.0, 12.0), gap=2.2)
             if xy:
                 obstacles.append(Box((xy[0], xy[1], height / 2), (hx, hy, height / 2),
                                      rng.uniform(0, math.pi), OLIVE if kind == "box" else TEAL))
         else:
             radius = rng.uniform(0.25, 0.9) if kind == "cylinder" else rng.uniform(0.05, 0.12)
             height = rng.uniform(2.0, 5.0)
-            xy = place(rng, radius, taken, (12.0, 12.0), gap=2.4)
+            xy = place(rng, radius, taken, (12.0, 12.0), gap=2.2)
             if xy:
                 obstacles.append(Cylinder((xy[0], xy[1], height / 2), radius, height,
                                           color=STEEL if kind == "cylinder" else RUST))
