@@ -60,22 +60,23 @@ def env_list(as_json: bool = typer.Option(False, "--json", help="print JSON inst
         env.close()
         rows.append({"key": spec.key, "id": spec.env_id, "name": spec.name, "size_m": d["size_m"],
                      "obstacles": d["obstacles"], "max_steps": d["max_steps"],
-                     "free_area_m2": round(d["free_area_m2"], 1), "description": spec.description})
+                     "flyable_area_m2": round(d["flyable_area_m2"], 1), "description": spec.description})
     if as_json:
         typer.echo(json.dumps({"scenes": rows, "defaults": asdict(EnvConfig())}, indent=2))
         return
     typer.echo(f"{'key':<5}{'gymnasium id':<27}{'size (m)':>10}{'obstacles':>10}{'max steps':>10}"
-               f"{'free m2':>9}  description")
+               f"{'flyable m2':>11}  description")
     for r in rows:
         size = f"{r['size_m'][0]:.0f}x{r['size_m'][1]:.0f}"
         typer.echo(f"{r['key']:<5}{r['id']:<27}{size:>10}{r['obstacles']:>10}{r['max_steps']:>10}"
-                   f"{r['free_area_m2']:>9.0f}  {r['description']}")
+                   f"{r['flyable_area_m2']:>11.0f}  {r['description']}")
     cfg = EnvConfig()
     typer.echo(f"\nall scenes: depth {cfg.height}x{cfg.width} (any HxW by --height/--width), "
                f"{cfg.hfov_deg:.0f} deg HFOV, range {cfg.far:.0f} m; speed {cfg.speed} m/s, "
                f"step {cfg.dt} s, yaw rate +-{cfg.yaw_rate_max_deg:.0f} deg/s (lag {cfg.yaw_lag_tau} s), "
                f"altitude {cfg.altitude} m, UAV radius {cfg.uav_radius} m, "
-               f"arrival radius {cfg.arrival_radius} m, start-goal >= {cfg.min_separation} m")
+               f"arrival radius {cfg.arrival_radius} m, start-goal >= {cfg.min_separation} m; "
+               f"starts and goals lie in the flyable area (a {cfg.passage_radius} m probe fits)")
 
 
 @env_app.command("show")

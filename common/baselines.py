@@ -85,10 +85,10 @@ class PlannerPolicy:
 
     def _plan(self, start: tuple[float, float], goal: tuple[float, float]) -> np.ndarray:
         env = self.env
-        free, xs, ys = env._free, env._xs, env._ys
+        free, xs, ys = env.free_mask, env.grid_x, env.grid_y
 
         def cell(pt: tuple[float, float]) -> tuple[int, int]:
-            cells = env._free_cells
+            cells = env.free_cells
             d = (xs[cells[:, 1]] - pt[0]) ** 2 + (ys[cells[:, 0]] - pt[1]) ** 2
             j, i = cells[int(np.argmin(d))]
             return int(j), int(i)

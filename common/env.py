@@ -100,10 +100,11 @@ class UAVNavEnv(gym.Env):
         self.max_steps = self.cfg.max_steps or self.scene.max_steps
         cam = Camera(self.cfg.height, self.cfg.width, self.cfg.hfov_deg, self.cfg.near, self.cfg.far)
         self.world = World(self.scene, cam, self.cfg.altitude, self.cfg.uav_radius)
-        self._free, self._xs, self._ys = self.world.free_grid(self.cfg.grid_resolution,
-                                                              self.cfg.passage_radius)
-        self._free_cells = np.argwhere(self._free)
-        if len(self._free_cells) == 0:
+        # where starts and goals are drawn from (and what the planner baseline plans over)
+        self.free_mask, self.grid_x, self.grid_y = self.world.free_grid(self.cfg.grid_resolution,
+                                                                        self.cfg.passage_radius)
+        self.free_cells = np.argwhere(self.free_mask)
+        if len(self.free_cells) == 0:
             raise ValueError(f"scene {self.scene.name} has no free space to fly in")
         self._range = self.cfg.max_range or self.cfg.far
         self._rate_max = math.radians(self.cfg.yaw_rate_max_deg)
@@ -247,9 +248,9 @@ class UAVNavEnv(gym.Env):
                 "distance": self._distance(), "step": self.steps, "goal": self.goal}
 
     def _sample_point(self) -> tuple[float, float]:
-        j, i = self._free_cells[self.np_random.integers(len(self._free_cells))]
+        j, i = self.free_cells[self.np_random.integers(len(self.free_cells))]
         jitter = self.np_random.uniform(-0.5, 0.5, 2) * self.cfg.grid_resolution
-        return float(self._xs[i] + jitter[0]), float(self._ys[j] + jitter[1])
+        return float(self.grid_x[i] + jitter[0]), float(self.grid_y[j] + jitter[1])
 
     def _sample_goal(self) -> tuple[float, float]:
         """A free point at least min_separation away (the farthest of 64 draws
@@ -293,7 +294,7 @@ class UAVNavEnv(gym.Env):
         return {**asdict(self.cfg), "scene": self.scene.key, "name": self.scene.name,
                 "size_m": list(self.scene.size), "obstacles": len(self.scene.obstacles),
                 "max_steps": self.max_steps,
-                "free_area_m2": float(self._free.sum() * self.cfg.grid_resolution ** 2)}
+                "flyable_area_m2": float(self.free_mask.sum() * self.cfg.grid_resolution ** 2)}
 
 
 def _wrap(angle: float) -> float:

@@ -9,17 +9,18 @@ Why the pieces look the way they do:
 - Depth: TinyRenderer z-buffer, converted to metres with
   depth = far*near / (far - (far - near)*z). That is planar depth (distance
   along the optical axis), the convention of depth cameras and AirSim.
-- Render cost: TinyRenderer pays ~120 ns per covered pixel and shades pixels
-  beyond the far plane before discarding them, so the world (a) builds long
-  boxes (walls) from pieces of at most 4 m, whose triangles' bounding boxes
-  waste less, and (b) hides, per frame, every body whose bounding circle lies
-  wholly beyond the far plane or outside the horizontal field of view (alpha 0 makes
-  TinyRenderer skip a body; collision is unaffected). Together about 20 % off
-  the frame time; tests check culled and full renders are identical.
+- Render cost: TinyRenderer pays ~120 ns per covered pixel, about half of it
+  rasterising (also for pixels it then discards as occluded or beyond the far
+  plane) and half shading. So the world (a) builds long boxes (walls) from
+  pieces of at most 4 m, whose triangles' bounding boxes waste less, and (b)
+  hides, per frame, every body whose bounding circle lies wholly beyond the
+  far plane or outside the horizontal field of view (alpha 0 makes
+  TinyRenderer skip a body; collision is unaffected): 5-35 % off the frame
+  time by scene. Tests check culled and full renders are identical.
 - Ground: the UAV flies level at a fixed altitude, so the ground plane's depth
   image is the same in every frame. It is computed once by ray-plane
   intersection and merged with `min` instead of being rasterised each frame,
-  which costs TinyRenderer as much as the whole obstacle set
+  which would cost about 2.3 ms a frame at 144 x 256
   (tests/test_env.py checks it against a rendered ground plane).
 """
 
@@ -30,12 +31,12 @@ from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
-
 import pybullet as p
 
 from navctl.common.scenes import Box, Cylinder, Primitive, Scene
 
 PARKED = (1.0e4, 1.0e4, -1.0e4)  # where idle probes wait, far from everything
+MAX_PIECE = 4.0  # m, longest box side built as one body
 # Collision groups, set explicitly on every body. Rays belong to group 1.
 # Obstacles (group 4) accept rays and probes but not each other, so touching
 # static parts (tower sections, pipe racks) cost nothing per query; probes
@@ -209,8 +210,9 @@ class World:
         restricted to the largest 4-connected component.
 
         A probe wider than the UAV means the component only runs through
-        passages the UAV can turn in, so any two of its cells are joined by a
-        flyable path. Returns (mask[ny, nx], xs, ys) with cell-centre coordinates.
+        passages wide enough to fly along with room to steer, not through
+        gaps the sphere would merely squeeze past. Returns (mask[ny, nx], xs,
+        ys) with cell-centre coordinates.
         """
         hx, hy = self.scene.half
         xs = np.arange(-hx + resolution / 2, hx, resolution)
@@ -239,9 +241,6 @@ class World:
         zbuf = np.asarray(img[3]).reshape(size, size)
         rgb[zbuf >= 1.0] = (205, 195, 170)  # ground
         return rgb, 2 * half / size
-
-
-MAX_PIECE = 4.0  # m, longest box side built as one body
 
 
 def _pieces(prim: Primitive) -> list[Primitive]:
