@@ -16,8 +16,10 @@ app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_
                   help="navctl: train HTARADrQ UAV navigation policies and fly them.")
 env_app = typer.Typer(no_args_is_help=True, help="The pybullet UAV environments (scenes A, B, C).")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: print figures, optionally write JSON.")
+plot_app = typer.Typer(no_args_is_help=True, help="Figures of the paper from runs and evaluations (PNG).")
 app.add_typer(env_app, name="env")
 app.add_typer(bench_app, name="bench")
+app.add_typer(plot_app, name="plot")
 
 EnvOpt = typer.Option("A", "--env", "-e", help="scene: A, B, C, open (or its name / gymnasium id)")
 SeedOpt = typer.Option(0, "--seed", help="seed of the first episode (episode k uses seed+k)")
@@ -112,7 +114,8 @@ def env_rollout(env: str = EnvOpt,
                 policy: str = typer.Option("greedy", help="random or greedy"),
                 episodes: int = typer.Option(20, min=1), seed: int = SeedOpt,
                 layout_seed: int = LayoutOpt, height: int = 144, width: int = 256,
-                json_out: Optional[Path] = typer.Option(None, "--json", help="also write the result here")) -> None:
+                as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+                out: Optional[Path] = typer.Option(None, "--out", help="also write the JSON here")) -> None:
     """Fly a baseline policy and print its success / collision / timeout rates."""
     from navctl.common.baselines import make_baseline, run_episodes
 
@@ -123,13 +126,8 @@ def env_rollout(env: str = EnvOpt,
         _fail(str(err))
     result = run_episodes(e, pol, episodes, seed)
     e.close()
-    crash = f"{result.mean_collision_steps:.1f}" if result.mean_collision_steps is not None else "-"
-    typer.echo(f"{e.scene.key} {policy}: {episodes} episodes  success {result.success_rate:.0%}  "
-               f"collision {result.collision_rate:.0%}  timeout {result.timeout_rate:.0%}  "
-               f"mean return {result.mean_return:+.2f}  mean steps {result.mean_steps:.1f}  "
-               f"steps to crash {crash}")
-    _write_json(json_out, {"env": e.scene.key, "policy": policy, "seed": seed,
-                           "layout_seed": layout_seed, **result.to_dict()})
+    _report({"env": e.scene.key, "policy": policy, "seed": seed, "layout_seed": layout_seed,
+             **result.to_dict()}, as_json, out)
 
 
 @bench_app.command("env")
@@ -142,6 +140,226 @@ def bench_env(json_out: Optional[Path] = typer.Option(None, "--json", help="writ
     report = run(tuple(s.strip() for s in scenes.split(",") if s.strip()), steps, 5 * steps)
     typer.echo(format_table(report))
     _write_json(json_out, report)
+
+
+def _parse_sets(sets: list[str]) -> dict:
+    """--set key=value overrides of TrainConfig fields (values parsed as JSON
+    when they parse, else kept as strings); net.key=value for NetConfig."""
+    out: dict = {}
+    for item in sets:
+        if "=" not in item:
+            _fail(f"--set wants key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if key.startswith("net."):
+            out.setdefault("net", {})[key[4:]] = value
+        else:
+            out[key] = value
+    return out
+
+
+@app.command()
+def train(algo: str = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, htaradrq or switches a+b"),
+          env: str = EnvOpt, preset: str = typer.Option("cpu", help="cpu or paper"),
+          steps: Optional[int] = typer.Option(None, help="env steps (default: the preset's)"),
+          seed: int = typer.Option(0), out: Path = typer.Option(..., "--out", "-o"),
+          resume: bool = typer.Option(False, help="continue the run in --out from its last checkpoint"),
+          serial: bool = typer.Option(True, help="Algorithm 1 in this one process (the only mode until "
+                                                 "distributed training lands)"),
+          sets: list[str] = typer.Option([], "--set", help="override a config field: key=value")) -> None:
+    """Train one algorithm on one scene (Algorithm 1)."""
+    import signal
+
+    from navctl.common import checkpoint
+    from navctl.common.config import preset as make_preset
+    from navctl.learner.serial import train_serial
+
+    overrides = _parse_sets(sets)
+    if steps is not None:
+        overrides["total_steps"] = steps
+    try:
+        if resume:
+            cfg = checkpoint.config_of(out)
+            if overrides:
+                from dataclasses import replace
+
+                cfg = replace(cfg, **{k: v for k, v in overrides.items() if k != "net"})
+        else:
+            cfg = make_preset(preset, algo, **overrides)
+        _make_env(env, 8, 8, 0).close()  # a bad scene name fails here, before any work
+    except (ValueError, TypeError) as e:
+        _fail(str(e))
+    stopping = {"flag": False}
+
+    def handler(signum, frame):  # finish the step in flight, checkpoint, exit
+        stopping["flag"] = True
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    typer.echo(f"train {cfg.algo.name} on {env} ({preset} preset, {cfg.height}x{cfg.width}, batch "
+               f"{cfg.batch_size}) for {cfg.total_steps} steps -> {out}")
+    try:
+        train_serial(cfg, env, out, seed=seed, resume=resume, log=typer.echo,
+                     stop=lambda: stopping["flag"])
+    except checkpoint.CheckpointError as e:
+        _fail(str(e))
+
+
+@app.command("eval")
+def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
+                                                  help="a run folder or one of its checkpoints"),
+             env: str = EnvOpt, episodes: int = typer.Option(100, min=1), seed: int = SeedOpt,
+             layout_seed: int = LayoutOpt,
+             as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
+             out: Optional[Path] = typer.Option(None, "--out", help="also write the JSON here")) -> None:
+    """Evaluate a trained policy: success / collision / timeout rates (Fig. 6),
+    flight steps of collision episodes (Table II), mean return."""
+    from navctl.common import checkpoint
+    from navctl.common.agent import AgentPolicy
+    from navctl.common.baselines import run_episodes
+
+    try:
+        agent = checkpoint.load_agent(checkpoint_path, seed=seed)
+    except checkpoint.CheckpointError as e:
+        _fail(str(e))
+    cfg = agent.cfg
+    e = _make_env(env, cfg.height, cfg.width, layout_seed)
+    result = run_episodes(e, AgentPolicy(agent), episodes, seed)
+    e.close()
+    doc = {"checkpoint": str(checkpoint.resolve(checkpoint_path)), "algo": cfg.algo.name, "env": e.scene.key,
+           "seed": seed, "layout_seed": layout_seed, **result.to_dict()}
+    _report(doc, as_json, out)
+
+
+def _report(doc: dict, as_json: bool, out: Optional[Path]) -> None:
+    """One evaluation result: a line for people or JSON for programs."""
+    if as_json:
+        typer.echo(json.dumps(doc, indent=2))
+    else:
+        crash = doc["mean_collision_steps"]
+        name = doc.get("algo") or doc.get("policy")
+        typer.echo(f"{doc['env']} {name}: {doc['episodes']} episodes  success {doc['success_rate']:.0%}  "
+                   f"collision {doc['collision_rate']:.0%}  timeout {doc['timeout_rate']:.0%}  "
+                   f"mean return {doc['mean_return']:+.2f}  mean steps {doc['mean_steps']:.1f}  "
+                   f"steps to crash {'-' if crash is None else f'{crash:.1f}'}")
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(doc, indent=2) + "\n")
+
+
+@bench_app.command("learner")
+def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
+                  algo: str = typer.Option("htaradrq"), seconds: float = typer.Option(10.0),
+                  device: str = typer.Option("cpu", help="cpu or cuda"),
+                  json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
+    """Sub-policy and master updates per second for a preset."""
+    from navctl.common.config import preset as make_preset
+    from navctl.learner.bench import bench_learner as run
+
+    try:
+        cfg = make_preset(preset, algo)
+    except ValueError as e:
+        _fail(str(e))
+    report = run(cfg, seconds, device)
+    for r in report["results"]:
+        master = "-" if r["master_updates_per_s"] is None else f"{r['master_updates_per_s']:.1f}"
+        typer.echo(f"{r['algo']} {preset}: batch {r['batch_size']}, {r['height']}x{r['width']}, "
+                   f"K={r['averaged_k']}, {r['device_name']} ({r['torch_threads']} threads): "
+                   f"{r['sub_updates_per_s']:.1f} sub-policy updates/s, {master} master updates/s")
+    _write_json(json_out, report)
+
+
+@plot_app.command("curves")
+def plot_curves(runs: list[Path] = typer.Argument(..., help="run folders (their metrics.jsonl)"),
+                out: Path = typer.Option(Path("curves.png"), "--out", "-o"),
+                metric: str = typer.Option("success_rate", help="an eval field: success_rate, mean_return, ..."),
+                baseline: list[Path] = typer.Option([], help="eval / rollout JSON drawn as a horizontal line")) -> None:
+    """Training curves (Fig. 5): evaluation `metric` against env steps, mean and
+    spread across the seeds of each algorithm and scene."""
+    from navctl.common.figures import curves_figure
+
+    groups: dict[str, list] = {}
+    for run in runs:
+        meta_file, metrics_file = run / "run.json", run / "metrics.jsonl"
+        if not meta_file.is_file() or not metrics_file.is_file():
+            _fail(f"{run} is not a training run (no run.json / metrics.jsonl)")
+        meta = json.loads(meta_file.read_text())
+        points = []
+        for line in metrics_file.read_text().splitlines():
+            rec = json.loads(line)
+            if rec.get("kind") == "eval" and rec.get(metric) is not None:
+                points.append((rec["step"], float(rec[metric])))
+        if points:
+            groups.setdefault(f"{meta['algo']} on {meta['env']}", []).append(points)
+    if not groups:
+        _fail(f"no evaluation with {metric!r} in those runs")
+    lines = {}
+    for path in baseline:
+        try:
+            doc = json.loads(path.read_text())
+            lines[f"{doc.get('algo') or doc['policy']} on {doc['env']}"] = float(doc[metric])
+        except (OSError, ValueError, KeyError) as e:
+            _fail(f"{path} is not an evaluation result with {metric!r}: {e}")
+    curves_figure(groups, out, metric.replace("_", " "), f"evaluation {metric} during training", lines)
+    typer.echo(f"wrote {out}")
+
+
+@plot_app.command("bars")
+def plot_bars(evals: list[Path] = typer.Argument(..., help="JSON files of navctl eval / env rollout --out"),
+              out: Path = typer.Option(Path("outcomes.png"), "--out", "-o")) -> None:
+    """Success / collision / timeout bars per policy and scene (Fig. 6)."""
+    from navctl.common.figures import outcome_bars
+
+    rows = []
+    for path in evals:
+        try:
+            doc = json.loads(path.read_text())
+            rows.append({"env": doc["env"], "label": doc.get("algo") or doc["policy"],
+                         **{k: doc[k] for k in ("success_rate", "collision_rate", "timeout_rate")}})
+        except (OSError, ValueError, KeyError) as e:
+            _fail(f"{path} is not an evaluation result: {e}")
+    outcome_bars(rows, out, "test episodes by outcome")
+    typer.echo(f"wrote {out}")
+
+
+@plot_app.command("attention")
+def plot_attention(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c"), env: str = EnvOpt,
+                   out: Path = typer.Option(Path("attention.png"), "--out", "-o"), seed: int = SeedOpt,
+                   moment: str = typer.Option("turn", help="straight (smallest yaw rate), turn (largest) "
+                                                           "or near (closest obstacle)")) -> None:
+    """The T frames of one moment of a flight with their attention weights and
+    the yaw rate chosen (Figs. 7-9)."""
+    import numpy as np
+
+    from navctl.common import checkpoint
+    from navctl.common.agent import AgentPolicy
+    from navctl.common.figures import attention_figure
+
+    if moment not in ("straight", "turn", "near"):
+        _fail(f"unknown moment {moment!r}: straight, turn or near")
+    try:
+        agent = checkpoint.load_agent(checkpoint_path, seed=seed)
+    except checkpoint.CheckpointError as e:
+        _fail(str(e))
+    e = _make_env(env, agent.cfg.height, agent.cfg.width, 0)
+    policy = AgentPolicy(agent)
+    obs, _ = e.reset(seed=seed)
+    record, done = [], False
+    while not done:
+        action = policy.act(obs)
+        record.append((agent.window.copy(), policy.last.attention, float(action[0]), e.top_view(384)))
+        obs, _, terminated, truncated, info = e.step(action)
+        done = terminated or truncated
+    e.close()
+    score = {"straight": lambda r: -abs(r[2]), "turn": lambda r: abs(r[2]),
+             "near": lambda r: -float(np.percentile(r[0][-1], 5))}[moment]
+    frames, weights, a, top = max(record[agent.cfg.net.frames - 1:] or record, key=score)
+    attention_figure(frames, weights, a * e.cfg.yaw_rate_max_deg, top, out,
+                     f"{agent.cfg.algo.name} on {env}, episode seed {seed}, {moment} ({info['outcome']})")
+    typer.echo(f"wrote {out}")
 
 
 @app.command()

@@ -27,3 +27,79 @@ def env_figure(top: np.ndarray, depth_m: np.ndarray, title: str, out: Path, far:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     plt.close(fig)
+
+
+def curves_figure(groups: dict[str, list[list[tuple[int, float]]]], out: Path, ylabel: str, title: str,
+                  baselines: dict[str, float] | None = None) -> None:
+    """Training curves (paper Fig. 5): per group the mean over its runs, with
+    the min-max spread shaded, on the steps all its runs share; baselines
+    (greedy, say) as dashed horizontal lines."""
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for label, value in (baselines or {}).items():
+        ax.axhline(value, ls="--", color="grey", lw=1)
+        ax.annotate(label, (0, value), xycoords=("axes fraction", "data"), xytext=(4, 3),
+                    textcoords="offset points", color="grey")
+    for label, runs in sorted(groups.items()):
+        steps = sorted(set.intersection(*(set(s for s, _ in r) for r in runs)))
+        if not steps:
+            continue
+        values = np.array([[dict(r)[s] for s in steps] for r in runs])
+        mean = values.mean(0)
+        ax.plot(steps, mean, label=f"{label} (n={len(runs)})")
+        if len(runs) > 1:
+            ax.fill_between(steps, values.min(0), values.max(0), alpha=0.2)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def outcome_bars(rows: list[dict], out: Path, title: str) -> None:
+    """Success / collision / timeout rates per policy (paper Fig. 6), one
+    panel per environment."""
+    envs = sorted({r["env"] for r in rows})
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 4.2), squeeze=False)
+    colours = {"success_rate": "tab:blue", "collision_rate": "tab:orange", "timeout_rate": "tab:green"}
+    for ax, env in zip(axes[0], envs):
+        mine = [r for r in rows if r["env"] == env]
+        x = np.arange(len(mine))
+        for i, (key, colour) in enumerate(colours.items()):
+            ax.bar(x + (i - 1) * 0.27, [100 * r[key] for r in mine], 0.27, color=colour,
+                   label=key.replace("_rate", ""))
+        ax.set_xticks(x, [r["label"] for r in mine], rotation=30, ha="right")
+        ax.set_ylim(0, 100)
+        ax.set_ylabel("% of episodes")
+        ax.set_title(f"environment {env}")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def attention_figure(frames: np.ndarray, weights: np.ndarray | None, yaw_rate_deg: float, top: np.ndarray,
+                     out: Path, title: str) -> None:
+    """The T depth frames of one moment with their attention weights and the
+    chosen yaw rate (paper Figs. 7-9), beside the top view."""
+    t = len(frames)
+    fig, axes = plt.subplots(1, t + 1, figsize=(3.2 * (t + 1), 3.4))
+    axes[0].imshow(top)
+    axes[0].axis("off")
+    axes[0].set_title("top view")
+    for i in range(t):
+        axes[i + 1].imshow(frames[i], cmap="viridis", vmin=0, vmax=255)
+        axes[i + 1].axis("off")
+        w = "-" if weights is None else f"{weights[i]:.3f}"
+        axes[i + 1].set_title(f"t-{t - 1 - i}: W = {w}")
+    fig.suptitle(f"{title} - yaw rate {yaw_rate_deg:+.1f} deg/s")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)

@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
+import torch
 
 import navctl  # noqa: F401  (registers the gymnasium ids)
 from navctl.common.env import UAVNavEnv
 from navctl.common.scenes import Primitive, Scene, perimeter
 
 SMALL = {"height": 36, "width": 64}
+
+# Tiny networks run fastest on one thread, and the suite's processes (and CI's
+# neighbours) would otherwise fight over the two cores with spinning OpenMP
+# threads: one thread here and in every subprocess the tests start.
+os.environ["OMP_NUM_THREADS"] = "1"
+torch.set_num_threads(1)
 
 
 def custom_scene(*obstacles: Primitive, size: tuple[float, float] = (40.0, 40.0),

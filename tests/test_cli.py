@@ -39,7 +39,7 @@ def test_env_show_writes_a_png(tmp_path):
 def test_env_rollout_prints_rates_and_writes_json(tmp_path):
     out = tmp_path / "r.json"
     proc = navctl("env", "rollout", "--env", "A", "--policy", "greedy", "--episodes", "5",
-                  "--height", "36", "--width", "64", "--json", str(out))
+                  "--height", "36", "--width", "64", "--out", str(out))
     assert "success" in proc.stdout and "collision" in proc.stdout
     r = json.loads(out.read_text())
     assert r["episodes"] == 5 and r["policy"] == "greedy"

@@ -1,0 +1,161 @@
+"""Checkpoints: safetensors for every network and optimiser tensor, JSON for
+the rest (config, counters, epsilon, versions, RNG states). Never pickle: a
+checkpoint may come from another machine, and torch.load on foreign files is
+how code gets executed (REFERENCES).
+
+Layout of a run folder:
+    run/config.json                 the TrainConfig the run was started with
+    run/checkpoints/step_000500/    networks.safetensors, optim.safetensors, state.json
+    run/checkpoints/latest          name of the newest complete checkpoint
+A checkpoint folder is written under a temporary name and renamed when
+complete, so a crash mid-write never leaves a half checkpoint as `latest`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from navctl.common.agent import Agent
+from navctl.common.config import TrainConfig
+from navctl.common.networks import Master, SubPolicy
+
+FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used, with the reason in words."""
+
+
+def _flatten_optim(prefix: str, opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for pid, st in sd["state"].items():
+        for name, value in st.items():
+            key = f"{prefix}.{pid}.{name}"
+            if torch.is_tensor(value):
+                tensors[key] = value.detach().cpu().contiguous()
+            else:
+                scalars[key] = value
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def _unflatten_optim(prefix: str, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> dict[str, Any]:
+    state: dict[int, dict[str, Any]] = {}
+    for key, value in list(tensors.items()) + list(meta["scalars"].items()):
+        if key.startswith(prefix + "."):
+            pid, name = key[len(prefix) + 1:].split(".", 1)
+            state.setdefault(int(pid), {})[name] = value
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def save(run: Path, step: int, modules: dict[str, torch.nn.Module],
+         optimizers: dict[str, torch.optim.Optimizer], state: dict[str, Any], cfg: TrainConfig) -> Path:
+    """Write checkpoint `step` of a run; returns its folder."""
+    ckdir = run / "checkpoints"
+    ckdir.mkdir(parents=True, exist_ok=True)
+    final = ckdir / f"step_{step:09d}"
+    tmp = ckdir / f".tmp_{step:09d}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    nets = {f"{name}.{k}": v.detach().cpu().contiguous() for name, m in modules.items()
+            for k, v in m.state_dict().items()}
+    save_file(nets, str(tmp / "networks.safetensors"))
+    opt_tensors, opt_meta = {}, {}
+    for name, opt in optimizers.items():
+        t, meta = _flatten_optim(name, opt)
+        opt_tensors.update(t)
+        opt_meta[name] = meta
+    save_file(opt_tensors, str(tmp / "optim.safetensors"))
+    doc = {"format": FORMAT, "step": step, "algo": cfg.algo.name, "config": cfg.to_dict(),
+           "optim": opt_meta, "state": state}
+    (tmp / "state.json").write_text(json.dumps(doc, indent=1))
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    (ckdir / "latest.tmp").write_text(final.name)
+    os.replace(ckdir / "latest.tmp", ckdir / "latest")
+    return final
+
+
+def resolve(path: Path) -> Path:
+    """A run folder, its checkpoints folder or one checkpoint -> the checkpoint folder."""
+    path = Path(path)
+    for candidate in (path / "checkpoints" / "latest", path / "latest"):
+        if candidate.is_file():
+            return candidate.parent / candidate.read_text().strip()
+    if (path / "state.json").is_file():
+        return path
+    raise CheckpointError(f"no checkpoint at {path} (expected a run folder, its checkpoints/ "
+                          f"or a step_* folder)")
+
+
+def read_state(path: Path) -> dict[str, Any]:
+    ck = resolve(path)
+    try:
+        doc = json.loads((ck / "state.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{ck}/state.json is unreadable: {e}") from None
+    if doc.get("format") != FORMAT:
+        raise CheckpointError(f"{ck} has checkpoint format {doc.get('format')!r}, this navctl reads {FORMAT}")
+    doc["path"] = str(ck)
+    return doc
+
+
+def config_of(path: Path) -> TrainConfig:
+    return TrainConfig.from_dict(read_state(path)["config"])
+
+
+def load(path: Path, modules: dict[str, torch.nn.Module], optimizers: dict[str, torch.optim.Optimizer],
+         cfg: TrainConfig) -> dict[str, Any]:
+    """Load a checkpoint into the given modules and optimisers (those present),
+    refusing another algorithm, a corrupt file or a mismatched shape."""
+    doc = read_state(path)
+    ck = Path(doc["path"])
+    if doc["algo"] != cfg.algo.name:
+        raise CheckpointError(f"{ck} holds a {doc['algo']} checkpoint, not {cfg.algo.name}")
+    try:
+        nets = load_file(str(ck / "networks.safetensors"))
+        opt_tensors = load_file(str(ck / "optim.safetensors")) if optimizers else {}
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{ck}: corrupt or missing tensors file ({e})") from None
+    for name, m in modules.items():
+        prefix = name + "."
+        sd = {k[len(prefix):]: v for k, v in nets.items() if k.startswith(prefix)}
+        try:
+            m.load_state_dict(sd, strict=True)
+        except RuntimeError as e:
+            first = str(e).strip().splitlines()
+            raise CheckpointError(f"{ck}: network {name!r} does not fit this configuration: "
+                                  f"{' '.join(first[:3])}") from None
+    for name, opt in optimizers.items():
+        if name not in doc["optim"]:
+            raise CheckpointError(f"{ck}: no optimiser state {name!r}")
+        opt.load_state_dict(_unflatten_optim(name, opt_tensors, doc["optim"][name]))
+    return doc["state"]
+
+
+def load_agent(path: Path, seed: int = 0, device: str = "cpu") -> Agent:
+    """The acting networks of a checkpoint (sub-policies' trunk + actor, the
+    master) as an Agent, without replay or optimisers: for eval and the pilot."""
+    from navctl.common.agent import Agent
+    from navctl.common.networks import Master, SubPolicy
+
+    cfg = config_of(path)
+    subs = [SubPolicy(cfg.net, cfg.algo).to(device) for _ in range(cfg.effective_m)]
+    master = Master(cfg.net, cfg.algo, cfg.n_sub_policies).to(device) if cfg.algo.hierarchical else None
+    modules: dict[str, torch.nn.Module] = {}
+    for k, sub in enumerate(subs):
+        modules[f"sub{k}.critic"], modules[f"sub{k}.actor"] = sub.critic, sub.actor
+    if master is not None:
+        modules["master.net"] = master
+    load(path, modules, {}, cfg)
+    for m in modules.values():
+        m.eval()
+    return Agent(cfg, subs, master, seed=seed, device=device)

@@ -1,0 +1,198 @@
+"""Hyper-parameters as typed data: the five algorithms and the presets.
+
+One implementation, five switches (paper Table III): `hierarchical`,
+`recurrent`, `attention`, `averaged`, plus `augment` (DrQ's random shift; off
+is SAC). An algorithm is a choice of switches; a preset is the rest of the
+numbers. Neither is a code path: `navctl train --algo drq --preset cpu` and
+`TrainConfig(algo=ALGOS["drq"], ...)` mean the same thing.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Switches:
+    """Which of the paper's mechanisms are on (Table III's columns)."""
+
+    augment: bool = False       # DrQ random shift, K=2 target / M=2 query augmentations
+    averaged: bool = False      # Eq. 2: average V(s') over K target snapshots
+    recurrent: bool = False     # LSTM over the T per-frame features (else frames stacked as channels)
+    attention: bool = False     # Eq. 4-5 temporal attention over the LSTM outputs
+    hierarchical: bool = False  # DQN master choosing one of M sub-policies every N steps
+
+    def validate(self) -> None:
+        if self.attention and not self.recurrent:
+            raise ValueError("attention weighs LSTM outputs: it needs recurrent=True")
+
+    @property
+    def name(self) -> str:
+        for key, algo in ALGOS.items():
+            if algo == self:
+                return key
+        on = [f.name for f in fields(self) if getattr(self, f.name)]
+        return "+".join(on) if on else "sac"
+
+
+ALGOS: dict[str, Switches] = {
+    "sac": Switches(),
+    "drq": Switches(augment=True),
+    "adrq": Switches(augment=True, averaged=True, recurrent=True),
+    "taradrq": Switches(augment=True, averaged=True, recurrent=True, attention=True),
+    "htaradrq": Switches(augment=True, averaged=True, recurrent=True, attention=True, hierarchical=True),
+}
+
+
+# The paper's Table III rows (hierarchical, recurrence, attention, averaged),
+# all on DrQ (augment); the first row is DrQ itself, the last HTARADrQ.
+TABLE_III: dict[str, Switches] = {
+    "drq": ALGOS["drq"],
+    "h": Switches(augment=True, hierarchical=True),
+    "h+r": Switches(augment=True, hierarchical=True, recurrent=True),
+    "h+r+att": Switches(augment=True, hierarchical=True, recurrent=True, attention=True),
+    "h+avg": Switches(augment=True, hierarchical=True, averaged=True),
+    "htaradrq": ALGOS["htaradrq"],
+}
+
+
+def switches_from(spec: str) -> Switches:
+    """An algorithm name ("htaradrq") or a '+'-joined list of switches
+    ("augment+recurrent"), so every row of Table III can be named."""
+    spec = spec.strip().lower()
+    if spec in ALGOS:
+        return ALGOS[spec]
+    names = {f.name for f in fields(Switches)}
+    parts = [p for p in spec.split("+") if p]
+    unknown = [p for p in parts if p not in names]
+    if unknown or not parts:
+        raise ValueError(f"unknown algorithm {spec!r}: use one of {', '.join(ALGOS)} "
+                         f"or switches joined by '+' from {', '.join(sorted(names))}")
+    sw = Switches(**{p: True for p in parts})
+    sw.validate()
+    return sw
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Network sizes. The encoder is DrQ's conv stack ending in global average
+    pooling; `strides` are the four conv strides."""
+
+    frames: int = 4                      # T
+    filters: int = 32
+    strides: tuple[int, ...] = (2, 1, 1, 1)
+    lstm_hidden: int = 128
+    hidden: int = 256                    # width of the actor's 3 and the critic's FC layers
+    master_hidden: int = 256
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything Algorithm 1 needs besides the environment (Table I)."""
+
+    algo: Switches = field(default_factory=lambda: ALGOS["htaradrq"])
+    net: NetConfig = field(default_factory=NetConfig)
+    height: int = 144
+    width: int = 256
+    total_steps: int = 100_000           # Z
+    seed_steps: int = 2_000              # n: uniform random actions and master choices
+    batch_size: int = 128                # B
+    gamma: float = 0.99
+    lr_sub: float = 2.5e-4               # lambda_s (actor, critic)
+    lr_master: float = 2.5e-4            # lambda_m
+    alpha: float = 0.1                   # fixed temperature (Table I)
+    auto_alpha: bool = False             # tune alpha towards target entropy -|A| instead
+    tau: float = 0.01                    # Polyak rate of the target critic
+    actor_every: int = 2                 # actor (and alpha) update period, as DrQ
+    target_every: int = 2                # Polyak update period, as DrQ
+    sub_capacity: int = 10_000           # per sub-policy
+    master_capacity: int = 20_000
+    n_sub_policies: int = 3              # M
+    sub_steps: int = 5                   # N: env steps per master decision
+    master_updates: int = 30             # master updates at each episode end
+    master_gamma_n: bool = False         # bootstrap Eq. 10 with gamma**N instead of gamma (paper)
+    master_target_every: int = 100       # master updates between hard target copies
+    eps_start: float = 1.0               # master epsilon-greedy schedule after the seed phase
+    eps_end: float = 0.05
+    eps_decay_steps: int = 20_000
+    averaged_k: int = 5                  # K of Eq. 2 (1 = plain target)
+    snapshot_every: int = 250            # C: updates between snapshot ring refreshes
+    aug_pad: int = 4                     # random shift in pixels
+    aug_targets: int = 2                 # DrQ K: augmented next observations per target
+    aug_queries: int = 2                 # DrQ M: augmented observations per critic loss
+    update_every: int = 1                # env steps per sub-policy update
+    eval_every: int = 5_000
+    eval_episodes: int = 40
+    checkpoint_every: int = 5_000
+    log_every: int = 1_000
+
+    def validate(self) -> None:
+        self.algo.validate()
+        if self.averaged_k < 1 or self.n_sub_policies < 1 or self.sub_steps < 1:
+            raise ValueError("averaged_k, n_sub_policies and sub_steps must be >= 1")
+        if self.batch_size < 2:
+            raise ValueError("batch_size must be >= 2")
+        h, w = self.height, self.width
+        for s in self.net.strides:  # 3x3 convs without padding
+            h, w = (h - 3) // s + 1, (w - 3) // s + 1
+        if h < 1 or w < 1:
+            raise ValueError(f"{self.height}x{self.width} frames are too small for conv strides "
+                             f"{tuple(self.net.strides)}")
+
+    @property
+    def effective_k(self) -> int:
+        """Snapshots averaged in Eq. 2: K with `averaged`, else 1."""
+        return self.averaged_k if self.algo.averaged else 1
+
+    @property
+    def effective_m(self) -> int:
+        """Sub-policies: M with `hierarchical`, else one policy."""
+        return self.n_sub_policies if self.algo.hierarchical else 1
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["algo_name"] = self.algo.name
+        return d
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> "TrainConfig":
+        d = {k: v for k, v in d.items() if k != "algo_name"}
+        known = {f.name for f in fields(TrainConfig)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+        net = d.pop("net", {})
+        algo = d.pop("algo", {})
+        if "strides" in net:
+            net["strides"] = tuple(net["strides"])
+        return TrainConfig(algo=Switches(**algo), net=NetConfig(**net), **d)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+# Presets are data: the paper's Table I, and the same algorithm sized for a
+# 2-core CPU (smaller frames, fewer filters, a second stride-2 conv, smaller
+# batch), so an hour of training makes real progress there.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {"height": 36, "width": 64, "batch_size": 32,
+            "net": {"filters": 16, "strides": (2, 2, 1, 1), "lstm_hidden": 64, "hidden": 256,
+                    "master_hidden": 128}},
+}
+
+
+def preset(name: str, algo: str | Switches = "htaradrq", **overrides: Any) -> TrainConfig:
+    """A preset for an algorithm, with field overrides (`net` as a dict)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    data = {**PRESETS[name], **overrides}
+    net_fields = {**PRESETS[name].get("net", {}), **overrides.get("net", {})}
+    net = NetConfig(**{k: tuple(v) if k == "strides" else v for k, v in net_fields.items()})
+    data.pop("net", None)
+    sw = switches_from(algo) if isinstance(algo, str) else algo
+    cfg = replace(TrainConfig(), algo=sw, net=net, **data)
+    cfg.validate()
+    return cfg

@@ -1,0 +1,166 @@
+"""HTARADrQ's networks (paper Fig. 2, Eq. 4-6), shared by learner, actors and pilot.
+
+Shapes: a window is uint8 frames (B, T, H, W) plus the state (B, 3).
+
+Sharing (DrQ's choice, kept): the critic owns the trunk (conv encoder, LSTM,
+attention). The actor reads the trunk's output detached, so the actor loss
+never moves the encoder; only the critic's TD loss shapes the features. This
+saves one encoder pass per update and is what DrQ found to work on pixels.
+The target critic and its K snapshots are full copies, trunk included.
+
+The master (DQN over M sub-policies, network xi) has a trunk of its own.
+
+Initialisation: the paper draws both levels' weights from a uniform
+distribution; PyTorch's default (Kaiming-uniform) init of Linear and Conv2d
+layers is such a draw, so it is kept.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from navctl.common.config import NetConfig, Switches
+
+STATE_DIM = 3
+LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # as DrQ
+
+
+class Encoder(nn.Module):
+    """DrQ's conv stack (3x3 convs, ReLU) with global average pooling in place
+    of the final Linear: one feature per channel, no parameters to overfit."""
+
+    def __init__(self, in_channels: int, filters: int, strides: tuple[int, ...]):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c = in_channels
+        for s in strides:
+            layers += [nn.Conv2d(c, filters, 3, stride=s), nn.ReLU()]
+            c = filters
+        self.convs = nn.Sequential(*layers)
+        self.out_dim = filters
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.convs(x).mean(dim=(2, 3))
+
+
+class Trunk(nn.Module):
+    """Window -> context vector U and attention weights W (or None).
+
+    - not recurrent: the T frames are stacked as channels (SAC / DrQ);
+    - recurrent: each frame is encoded alone, an LSTM runs over the T
+      features, and U is its last output;
+    - attention (Eq. 4-5): W_i = softmax_i(ReLU(w_i . h_i + b_i)) with one
+      (w_i, b_i) per window position, U = sum_i W_i h_i.
+    """
+
+    def __init__(self, net: NetConfig, sw: Switches):
+        super().__init__()
+        self.recurrent, self.attention = sw.recurrent, sw.attention
+        self.frames = net.frames
+        self.encoder = Encoder(1 if sw.recurrent else net.frames, net.filters, net.strides)
+        if sw.recurrent:
+            self.lstm = nn.LSTM(net.filters, net.lstm_hidden, batch_first=True)
+            self.out_dim = net.lstm_hidden
+        else:
+            self.out_dim = net.filters
+        if sw.attention:
+            self.att_w = nn.Parameter(torch.empty(net.frames, net.lstm_hidden).uniform_(
+                -1 / math.sqrt(net.lstm_hidden), 1 / math.sqrt(net.lstm_hidden)))
+            self.att_b = nn.Parameter(torch.zeros(net.frames))
+
+    def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        b, t, h, w = frames.shape
+        x = frames.float() / 255.0 - 0.5
+        if not self.recurrent:
+            return self.encoder(x), None
+        feats = self.encoder(x.reshape(b * t, 1, h, w)).reshape(b, t, -1)
+        out, _ = self.lstm(feats)  # (B, T, hidden): h_i for every window position
+        if not self.attention:
+            return out[:, -1], None
+        scores = F.relu((out * self.att_w).sum(-1) + self.att_b)  # (B, T)
+        weights = torch.softmax(scores, dim=1)
+        return (weights.unsqueeze(-1) * out).sum(1), weights
+
+
+def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    """Three fully connected layers."""
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                         nn.Linear(hidden, out_dim))
+
+
+class Critic(nn.Module):
+    """Twin soft Q-functions (theta) on a shared trunk."""
+
+    def __init__(self, net: NetConfig, sw: Switches):
+        super().__init__()
+        self.trunk = Trunk(net, sw)
+        d = self.trunk.out_dim + STATE_DIM + 1
+        self.q1, self.q2 = mlp(d, net.hidden, 1), mlp(d, net.hidden, 1)
+
+    def features(self, frames: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        context, weights = self.trunk(frames)
+        return torch.cat([context, state], dim=-1), weights
+
+    def q(self, feats: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([feats, action], dim=-1)
+        return self.q1(x), self.q2(x)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy (phi) on trunk features."""
+
+    def __init__(self, feat_dim: int, hidden: int):
+        super().__init__()
+        self.net = mlp(feat_dim, hidden, 2)
+
+    def forward(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_std = self.net(feats).chunk(2, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+        return mu, log_std
+
+    def sample(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised action in [-1, 1] and its log-probability."""
+        mu, log_std = self(feats)
+        std = log_std.exp()
+        u = mu + std * torch.randn_like(mu)
+        a = torch.tanh(u)
+        log_prob = (-0.5 * ((u - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1, keepdim=True)
+        return a, log_prob
+
+    def mean_action(self, feats: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(feats)[0])
+
+
+class SubPolicy(nn.Module):
+    """One sub-policy (varphi): critic theta, its target, and actor phi."""
+
+    def __init__(self, net: NetConfig, sw: Switches):
+        super().__init__()
+        self.critic = Critic(net, sw)
+        self.actor = Actor(self.critic.trunk.out_dim + STATE_DIM, net.hidden)
+
+    @torch.no_grad()
+    def act(self, frames: torch.Tensor, state: torch.Tensor,
+            deterministic: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        feats, weights = self.critic.features(frames, state)
+        a = self.actor.mean_action(feats) if deterministic else self.actor.sample(feats)[0]
+        return a, weights
+
+
+class Master(nn.Module):
+    """DQN master (xi): Q-values over the M sub-policies (Eq. 6)."""
+
+    def __init__(self, net: NetConfig, sw: Switches, n_sub: int):
+        super().__init__()
+        self.trunk = Trunk(net, sw)
+        self.head = mlp(self.trunk.out_dim + STATE_DIM, net.master_hidden, n_sub)
+
+    def forward(self, frames: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        context, _ = self.trunk(frames)
+        return self.head(torch.cat([context, state], dim=-1))
+

@@ -1,0 +1,124 @@
+"""The whole learning state of a run: M sub-learners, the master learner, the
+replay and the counters, with checkpoint save/load. The serial loop and the
+distributed learner both drive this object."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from navctl.common.agent import Agent
+from navctl.common.config import TrainConfig
+from navctl.common import checkpoint
+from navctl.learner.replay import Replay
+from navctl.learner.updates import MasterLearner, SubLearner
+
+
+@dataclass
+class Counters:
+    env_steps: int = 0
+    episodes: int = 0
+    version: int = 0  # bumped whenever acting weights change (one per sub-policy update)
+    sub_updates: list[int] = field(default_factory=list)
+    master_updates: int = 0
+
+
+class HTARADrQ:
+    def __init__(self, cfg: TrainConfig, seed: int = 0, device: torch.device | str = "cpu"):
+        cfg.validate()
+        self.cfg, self.device = cfg, device
+        torch.manual_seed(seed)
+        self.subs = [SubLearner(cfg, device) for _ in range(cfg.effective_m)]
+        self.master = MasterLearner(cfg, device) if cfg.algo.hierarchical else None
+        self.replay = Replay(cfg)
+        self.rng = np.random.default_rng(seed)
+        self.gen = torch.Generator(device="cpu").manual_seed(seed)
+        self.counters = Counters(sub_updates=[0] * cfg.effective_m)
+
+    def make_agent(self, seed: int) -> Agent:
+        """An agent acting with this learner's own networks (serial training)."""
+        return Agent(self.cfg, [s.policy for s in self.subs], self.master.net if self.master else None,
+                     seed=seed, device=self.device)
+
+    def epsilon(self) -> float:
+        """Master exploration after the seed phase: linear decay."""
+        cfg = self.cfg
+        t = max(0, self.counters.env_steps - cfg.seed_steps) / max(1, cfg.eps_decay_steps)
+        return cfg.eps_start + (cfg.eps_end - cfg.eps_start) * min(1.0, t)
+
+    def update_sub(self, k: int) -> dict[str, float] | None:
+        """One update of sub-policy k from its own ring (None until it holds a batch)."""
+        ring = self.replay.sub[k]
+        if not self.replay.ready(ring, self.cfg.batch_size):
+            return None
+        batch = self.replay.sample(ring, self.cfg.batch_size, self.rng, self.device)
+        out = self.subs[k].update(batch, self.gen)
+        self.counters.sub_updates[k] += 1
+        self.counters.version += 1
+        return out
+
+    def update_master(self, times: int) -> dict[str, float] | None:
+        if self.master is None or not self.replay.ready(self.replay.master, self.cfg.batch_size):
+            return None
+        out: dict[str, float] = {}
+        for _ in range(times):
+            batch = self.replay.sample(self.replay.master, self.cfg.batch_size, self.rng, self.device)
+            out = self.master.update(batch, self.gen)
+            self.counters.master_updates += 1
+        return out
+
+    # -- checkpoints -------------------------------------------------------------
+
+    def _named(self) -> tuple[dict[str, torch.nn.Module], dict[str, torch.optim.Optimizer]]:
+        modules: dict[str, torch.nn.Module] = {}
+        optims: dict[str, torch.optim.Optimizer] = {}
+        for k, sub in enumerate(self.subs):
+            modules.update({f"sub{k}.{n}": m for n, m in sub.modules().items()})
+            optims.update({f"sub{k}.{n}": o for n, o in sub.optimizers().items()})
+            if sub.cfg.auto_alpha:
+                modules[f"sub{k}.alpha"] = _AlphaHolder(sub)
+        if self.master is not None:
+            modules.update({f"master.{n}": m for n, m in self.master.modules().items()})
+            optims.update({f"master.{n}": o for n, o in self.master.optimizers().items()})
+        return modules, optims
+
+    def save(self, run: Path, extra: dict[str, Any]) -> Path:
+        modules, optims = self._named()
+        state = {"counters": asdict(self.counters), "epsilon": self.epsilon(),
+                 "rng": self.rng.bit_generator.state, "torch_gen": self.gen.get_state().tolist(),
+                 "torch_rng": torch.get_rng_state().tolist(),
+                 "updates": [s.updates for s in self.subs],
+                 "master_net_updates": self.master.updates if self.master else 0, **extra}
+        return checkpoint.save(Path(run), self.counters.env_steps, modules, optims, state, self.cfg)
+
+    def load(self, path: Path, with_optimizers: bool = True) -> dict[str, Any]:
+        modules, optims = self._named()
+        state = checkpoint.load(path, modules, optims if with_optimizers else {}, self.cfg)
+        self.counters = Counters(**state["counters"])
+        self.rng.bit_generator.state = state["rng"]
+        self.gen.set_state(torch.tensor(state["torch_gen"], dtype=torch.uint8))
+        torch.set_rng_state(torch.tensor(state["torch_rng"], dtype=torch.uint8))
+        for sub, n in zip(self.subs, state["updates"]):
+            sub.updates = n
+        if self.master is not None:
+            self.master.updates = state["master_net_updates"]
+        return state
+
+
+class _AlphaHolder(torch.nn.Module):
+    """Lets the tuned temperature travel in the networks file."""
+
+    def __init__(self, sub: SubLearner):
+        super().__init__()
+        self.sub = sub
+
+    def state_dict(self, *args, **kwargs):  # type: ignore[override]
+        return {"log_alpha": self.sub.log_alpha.detach().reshape(1)}
+
+    def load_state_dict(self, sd, strict: bool = True, assign: bool = False):  # type: ignore[override]
+        with torch.no_grad():
+            self.sub.log_alpha.copy_(sd["log_alpha"].reshape(()))

@@ -1,0 +1,77 @@
+"""What a run reports: a progress line on the console, TensorBoard scalars
+and `metrics.jsonl` (one JSON object a line: kind "episode", "train" or
+"eval"), all from the same numbers."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable
+
+from navctl.common.baselines import EvalResult
+
+
+class Metrics:
+    def __init__(self, out: Path, total: int, log: Callable[[str], None] = print, every_s: float = 10.0):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.out = Path(out)
+        self.file = (self.out / "metrics.jsonl").open("a")
+        self.tb = SummaryWriter(str(self.out / "tb"))
+        self.total, self.log, self.every_s = total, log, every_s
+        self.recent: deque[str] = deque(maxlen=50)
+        self.returns: deque[float] = deque(maxlen=50)
+        self.losses: dict[str, float] = {}
+        self.n_updates = 0
+        self.t0 = self.t_last = time.perf_counter()
+        self.updates_last = 0
+        self.step_last = 0
+
+    def _write(self, kind: str, step: int, values: dict[str, Any]) -> None:
+        self.file.write(json.dumps({"kind": kind, "step": step, "time": round(time.time(), 3), **values}) + "\n")
+        self.file.flush()
+        for k, v in values.items():
+            if isinstance(v, (int, float)) and v is not None:
+                self.tb.add_scalar(f"{kind}/{k}", v, step)
+
+    def add_update(self, out: dict[str, float] | None) -> None:
+        if out:
+            self.n_updates += 1
+            self.losses.update(out)
+
+    def episode(self, counters, ret: float, info: dict[str, Any], epsilon: float) -> None:
+        step = counters.env_steps
+        self.recent.append(info["outcome"])
+        self.returns.append(ret)
+        self._write("episode", step, {"episode": counters.episodes, "return": ret, "outcome": info["outcome"],
+                                      "length": info["step"]})
+        now = time.perf_counter()
+        if now - self.t_last < self.every_s and step < self.total:
+            return
+        dt = now - self.t_last
+        ups = (self.n_updates - self.updates_last) / max(dt, 1e-9)
+        steps_per_s = (step - self.step_last) / max(dt, 1e-9)  # recent rate: the seed phase is faster
+        self.t_last, self.updates_last, self.step_last = now, self.n_updates, step
+        n = len(self.recent)
+        success = self.recent.count("arrival") / n
+        crash = self.recent.count("crash") / n
+        eta = (self.total - step) / max(steps_per_s, 1e-9)
+        self._write("train", step, {"updates_per_s": ups, "env_steps_per_s": steps_per_s, "epsilon": epsilon,
+                                    "success_recent": success, "return_recent": sum(self.returns) / n,
+                                    **self.losses})
+        self.log(f"step {step:>7}/{self.total}  ep {counters.episodes:>5}  success {success:4.0%}  "
+                 f"crash {crash:4.0%}  return {sum(self.returns) / n:+6.2f}  {steps_per_s:5.1f} steps/s  "
+                 f"{ups:5.1f} upd/s  eta {eta / 60:5.1f} min")
+
+    def eval(self, step: int, result: EvalResult) -> None:
+        values = {k: v for k, v in result.to_dict().items() if k != "outcomes"}
+        self._write("eval", step, values)
+        self.log(f"eval @ {step}: success {result.success_rate:.0%}  collision {result.collision_rate:.0%}  "
+                 f"timeout {result.timeout_rate:.0%}  mean return {result.mean_return:+.2f} "
+                 f"({result.episodes} episodes)")
+
+    def close(self) -> None:
+        self.file.close()
+        self.tb.close()

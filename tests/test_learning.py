@@ -1,0 +1,211 @@
+"""HTARADrQ's rules against hand computations (tiny networks, real torch)."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from navctl.common.agent import Agent, to_u8
+from navctl.common.config import ALGOS, TABLE_III, Switches, preset, switches_from
+from navctl.common.networks import Encoder, SubPolicy, Trunk
+from navctl.learner.augment import random_shift
+from navctl.learner.core import HTARADrQ
+from navctl.learner.replay import Batch, Replay
+from navctl.learner.updates import MasterLearner, SubLearner
+
+TINY_NET = {"filters": 8, "strides": (2, 1, 1, 1), "lstm_hidden": 16, "hidden": 32, "master_hidden": 32}
+
+
+def tiny(algo="htaradrq", **kw):
+    return preset("cpu", algo, height=16, width=24, batch_size=8, net=TINY_NET, **kw)
+
+
+def batch_of(cfg, b=8, seed=0, terminated=None) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    t, h, w = cfg.net.frames, cfg.height, cfg.width
+
+    def frames():
+        return torch.randint(0, 256, (b, t, h, w), dtype=torch.uint8, generator=g)
+
+    term = torch.zeros(b, 1) if terminated is None else terminated
+    return Batch(frames=frames(), state=torch.rand(b, 3, generator=g), action=torch.rand(b, 1, generator=g) * 2 - 1,
+                 reward=torch.randn(b, 1, generator=g), next_frames=frames(), next_state=torch.rand(b, 3, generator=g),
+                 terminated=term, truncated=torch.zeros(b, 1), steps=torch.full((b, 1), 5.0))
+
+
+def test_every_named_algorithm_and_table_iii_row_is_expressible():
+    assert switches_from("sac") == Switches()
+    assert switches_from("augment+averaged+recurrent") == ALGOS["adrq"]
+    for name, sw in TABLE_III.items():
+        spec = "+".join(f for f in ("augment", "hierarchical", "recurrent", "attention", "averaged")
+                        if getattr(sw, f))
+        assert switches_from(spec) == sw, name
+    with pytest.raises(ValueError, match="needs recurrent"):
+        switches_from("attention")
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        switches_from("ppo")
+    with pytest.raises(ValueError, match="too small for conv strides"):
+        preset("cpu", "drq", height=8, width=8)
+    with pytest.raises(ValueError, match="unknown preset"):
+        preset("gpu")
+
+
+def test_gap_gives_one_feature_per_channel():
+    enc = Encoder(1, 8, (2, 1, 1, 1))
+    x = torch.rand(5, 1, 16, 24)
+    out = enc(x)
+    assert out.shape == (5, 8)
+    torch.testing.assert_close(out, enc.convs(x).mean(dim=(2, 3)))
+
+
+def test_attention_weights_are_a_softmax_and_weigh_lstm_outputs():
+    cfg = tiny("taradrq")
+    trunk = Trunk(cfg.net, cfg.algo)
+    frames = torch.randint(0, 256, (6, 4, 16, 24), dtype=torch.uint8)
+    context, weights = trunk(frames)
+    assert weights.shape == (6, 4) and torch.all(weights > 0)
+    torch.testing.assert_close(weights.sum(1), torch.ones(6))
+    # by hand: Eq. 4-5 on the LSTM outputs
+    x = frames.float() / 255 - 0.5
+    h, _ = trunk.lstm(trunk.encoder(x.reshape(24, 1, 16, 24)).reshape(6, 4, -1))
+    scores = torch.relu((h * trunk.att_w).sum(-1) + trunk.att_b)
+    w = torch.exp(scores) / torch.exp(scores).sum(1, keepdim=True)
+    torch.testing.assert_close(weights, w)
+    torch.testing.assert_close(context, (w.unsqueeze(-1) * h).sum(1))
+
+
+def test_shift_stays_within_the_pad_and_is_shared_by_the_window():
+    base = torch.arange(16 * 24, dtype=torch.float32).reshape(16, 24)
+    frames = torch.stack([base + 1000 * t for t in range(4)]).unsqueeze(0).repeat(3, 1, 1, 1)
+    shifts = torch.tensor([[0, 0], [8, 8], [3, 5]])
+    out = random_shift(frames, 4, shifts=shifts)
+    padded = torch.nn.functional.pad(frames, (4, 4, 4, 4), mode="replicate")
+    for i, (dy, dx) in enumerate(shifts.tolist()):
+        torch.testing.assert_close(out[i], padded[i, :, dy:dy + 16, dx:dx + 24])
+        for t in range(4):  # every frame of a window moved by the same shift
+            torch.testing.assert_close(out[i, t] - out[i, 0], torch.full((16, 24), 1000.0 * t))
+    drawn = random_shift(frames, 4, torch.Generator().manual_seed(1))
+    assert drawn.shape == frames.shape
+    diffs = {round(float((drawn[i, 0] - base).flatten()[200])) for i in range(3)}
+    assert all(abs(d) <= 4 * 24 + 4 for d in diffs)  # at most pad rows and pad columns away
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_averaged_target_is_the_mean_over_k_estimates(k):
+    cfg = tiny("adrq", averaged_k=k)
+    learner = SubLearner(cfg)
+    for i, net in enumerate(learner.estimates()):  # make the K estimates differ
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(0.05 * (i + 1))
+    assert len(learner.estimates()) == k
+    b = batch_of(cfg, terminated=torch.tensor([[0.0]] * 6 + [[1.0]] * 2))
+    torch.manual_seed(7)
+    got = learner.target_value(b.next_frames, b.next_state, b.reward, b.terminated)
+    torch.manual_seed(7)  # the same a' ~ pi(s') by hand
+    feats, _ = learner.policy.critic.features(b.next_frames, b.next_state)
+    a_next, log_pi = learner.policy.actor.sample(feats)
+    values = []
+    for critic in learner.estimates():
+        f, _ = critic.features(b.next_frames, b.next_state)
+        q1, q2 = critic.q(f, a_next)
+        values.append(torch.min(q1, q2) - cfg.alpha * log_pi)
+    want = b.reward + cfg.gamma * (1 - b.terminated) * sum(values) / k
+    torch.testing.assert_close(got, want.detach())
+    torch.testing.assert_close(got[6:], b.reward[6:])  # terminal: no bootstrap
+
+
+def test_snapshot_ring_refreshes_every_c_updates():
+    cfg = tiny("adrq", averaged_k=3, snapshot_every=2, target_every=1)
+    learner = SubLearner(cfg)
+    first = learner.snapshots[0]
+    learner.update(batch_of(cfg, seed=1))
+    assert learner.snapshots[0] is first
+    learner.update(batch_of(cfg, seed=2))
+    assert len(learner.snapshots) == 2 and learner.snapshots[0] is not first
+    newest = learner.snapshots[-1]
+    for a, b in zip(newest.parameters(), learner.target.parameters()):
+        torch.testing.assert_close(a, b)  # a copy of the Polyak target at that moment
+
+
+@pytest.mark.parametrize("gamma_n", [False, True])
+def test_master_target_uses_gamma_or_gamma_to_the_n(gamma_n):
+    cfg = tiny("htaradrq", master_gamma_n=gamma_n)
+    m = MasterLearner(cfg)
+    b = batch_of(cfg, terminated=torch.tensor([[0.0]] * 7 + [[1.0]]))
+    with torch.no_grad():
+        q_next = m.target(b.next_frames, b.next_state).max(1, keepdim=True).values
+    discount = cfg.gamma ** 5 if gamma_n else cfg.gamma
+    want = b.reward + discount * (1 - b.terminated) * q_next
+    torch.testing.assert_close(m.td_target(b, b.next_frames), want)
+
+
+def test_replay_windows_stay_in_their_episode_and_keep_flags_apart():
+    cfg = tiny("drq", sub_capacity=100)
+    r = Replay(cfg)
+    rng = np.random.default_rng(0)
+    prev = None
+    episode_of = {}
+    for ep in range(20):
+        prev = None
+        length = int(rng.integers(2, 9))
+        for t in range(length + 1):
+            frame = np.full((16, 24), ep * 10 + t, np.uint8)
+            idx = r.add_obs(frame, np.array([ep, t, 0], np.float32), prev)
+            episode_of[idx] = ep
+            if prev is not None:
+                last = t == length
+                r.add_sub(0, prev, np.array([0.1]), 0.5, idx, terminated=last and ep % 2 == 0,
+                          truncated=last and ep % 2 == 1)
+            prev = idx
+    b = r.sample(r.sub[0], 64, rng)
+    for i in range(64):
+        eps = {int(v) // 10 for v in b.frames[i, :, 0, 0]}
+        assert len(eps) == 1  # one episode per window
+        assert int(b.frames[i, -1, 0, 0]) // 10 == int(b.state[i, 0])
+        assert not (b.terminated[i] and b.truncated[i])
+    ring = r.sub[0]
+    n = len(ring)
+    assert ring.terminated[:n].any() and ring.truncated[:n].any()
+    for j in range(n):  # flags as inserted: even episodes end by crash/arrival, odd by time limit
+        if ring.terminated[j]:
+            assert episode_of[int(ring.obs[j])] % 2 == 0
+        if ring.truncated[j]:
+            assert episode_of[int(ring.obs[j])] % 2 == 1
+
+
+def test_seed_phase_actions_ignore_the_networks():
+    cfg = tiny("htaradrq")
+    a, b = HTARADrQ(cfg, seed=1), HTARADrQ(cfg, seed=2)  # different weights
+    obs = {"depth": np.random.default_rng(0).random((1, 16, 24), np.float32), "state": np.zeros(3, np.float32)}
+    agents = [x.make_agent(seed=5) for x in (a, b)]
+    for ag in agents:
+        ag.reset(obs)
+    random_actions = [[ag.act("random").action[0] for _ in range(20)] for ag in agents]
+    assert random_actions[0] == random_actions[1]
+    assert len(set(random_actions[0])) == 20 and all(-1 <= x <= 1 for x in random_actions[0])
+    for ag in agents:
+        ag.reset(obs)
+    explored = [ag.act("eval").action[0] for ag in agents]
+    assert explored[0] != explored[1]
+
+
+def test_master_chooses_every_n_steps():
+    cfg = tiny("htaradrq", sub_steps=3)
+    agent = HTARADrQ(cfg).make_agent(0)
+    obs = {"depth": np.zeros((1, 16, 24), np.float32), "state": np.zeros(3, np.float32)}
+    agent.reset(obs)
+    marks = [agent.act("random").new_segment for _ in range(9)]
+    assert marks == [True, False, False] * 3
+    flat = Agent(tiny("drq"), [SubPolicy(tiny("drq").net, ALGOS["drq"])], None)
+    flat.reset(obs)
+    assert not any(flat.act("eval").new_segment for _ in range(4))
+
+
+def test_to_u8_quantises_like_the_replay():
+    d = np.array([[[0.0, 0.5, 1.0, 1.2]]], np.float32)
+    assert to_u8(d).tolist() == [[0, 128, 255, 255]]

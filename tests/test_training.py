@@ -1,0 +1,160 @@
+"""The serial training loop, checkpoints and resume, on real envs and torch."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from navctl.common import checkpoint
+from navctl.common.config import preset
+from navctl.learner.core import HTARADrQ
+from navctl.learner.serial import evaluate, train_serial
+from test_cli import NAVCTL
+from test_learning import TINY_NET
+
+
+def quick(algo="htaradrq", **kw):
+    base = dict(height=16, width=24, batch_size=8, net=TINY_NET, total_steps=240, seed_steps=80,
+                eval_every=120, eval_episodes=2, checkpoint_every=100, sub_steps=3)
+    return preset("cpu", algo, **{**base, **kw})
+
+
+def quiet(_: str) -> None:
+    pass
+
+
+@pytest.mark.parametrize("algo", ["sac", "drq", "adrq", "taradrq", "htaradrq"])
+def test_smoke_run_of_every_algorithm(tmp_path, algo):
+    algo_state = train_serial(quick(algo), "open", tmp_path / algo, seed=0, log=quiet)
+    c = algo_state.counters
+    assert c.env_steps >= 240 and c.episodes > 0
+    assert sum(c.sub_updates) >= 240 - 80 - 10  # one update per step after the seed phase
+    assert (c.master_updates > 0) == (algo == "htaradrq")
+    lines = [json.loads(x) for x in (tmp_path / algo / "metrics.jsonl").read_text().splitlines()]
+    assert {x["kind"] for x in lines} >= {"episode", "eval"}
+    assert (tmp_path / algo / "checkpoints" / "latest").is_file()
+    assert list((tmp_path / algo / "tb").iterdir())
+
+
+def test_master_reward_is_the_sum_of_its_sub_rewards(tmp_path):
+    algo = train_serial(quick("htaradrq"), "open", tmp_path / "h", seed=1, log=quiet)
+    rep = algo.replay
+    reward_at: dict[int, float] = {}
+    for ring in rep.sub:
+        for j in range(len(ring)):
+            reward_at[int(ring.obs[j])] = float(ring.reward[j])
+    m = rep.master
+    assert len(m) > 10
+    for j in range(len(m)):
+        o, o2 = int(m.obs[j]), int(m.next_obs[j])
+        assert int(m.steps[j]) == o2 - o and 1 <= o2 - o <= 3
+        assert float(m.reward[j]) == pytest.approx(sum(reward_at[i] for i in range(o, o2)), abs=1e-5)
+    assert (m.steps[: len(m)] < 3).any()  # episodes also end mid-segment
+
+
+def test_checkpoint_resume_keeps_counters_and_outputs(tmp_path):
+    cfg = quick("htaradrq")
+    run = tmp_path / "run"
+    trained = train_serial(cfg, "open", run, seed=0, log=quiet)
+    restored = HTARADrQ(cfg, seed=123)
+    restored.load(run)
+    assert restored.counters == trained.counters
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (4, 4, 16, 24), dtype=torch.uint8, generator=g)
+    state = torch.rand(4, 3, generator=g)
+    for a, b in zip(trained.subs, restored.subs):
+        fa, wa = a.policy.critic.features(frames, state)
+        fb, wb = b.policy.critic.features(frames, state)
+        torch.testing.assert_close(fa, fb)
+        torch.testing.assert_close(wa, wb)
+        torch.testing.assert_close(a.policy.actor(fa)[0], b.policy.actor(fb)[0])
+        for sa, sb in zip(a.snapshots, b.snapshots):
+            torch.testing.assert_close(sa.q(fa, state[:, :1])[0], sb.q(fb, state[:, :1])[0])
+    torch.testing.assert_close(trained.master.net(frames, state), restored.master.net(frames, state))
+    opt_a = trained.subs[0].critic_opt.state_dict()["state"]
+    opt_b = restored.subs[0].critic_opt.state_dict()["state"]
+    torch.testing.assert_close(opt_a[0]["exp_avg"], opt_b[0]["exp_avg"])
+    # resume continues the same counters
+    before = trained.counters
+    cont = train_serial(quick("htaradrq", total_steps=400), "open", run, seed=0, resume=True, log=quiet)
+    assert cont.counters.env_steps >= 400 and cont.counters.episodes > before.episodes
+    assert cont.counters.version > before.version
+    with pytest.raises(checkpoint.CheckpointError, match="already holds a run"):
+        train_serial(cfg, "open", run, seed=0, log=quiet)
+
+
+def test_bad_checkpoints_are_refused_with_a_reason(tmp_path):
+    run = tmp_path / "drq"
+    train_serial(quick("drq", total_steps=120), "open", run, seed=0, log=quiet)
+    with pytest.raises(checkpoint.CheckpointError, match="holds a drq checkpoint, not htaradrq"):
+        HTARADrQ(quick("htaradrq")).load(run)
+    with pytest.raises(checkpoint.CheckpointError, match="does not fit"):
+        HTARADrQ(quick("drq", net={**TINY_NET, "filters": 4})).load(run)
+    bad = tmp_path / "corrupt"
+    shutil.copytree(run, bad)
+    ck = checkpoint.resolve(bad)
+    data = (ck / "networks.safetensors").read_bytes()
+    (ck / "networks.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
+        HTARADrQ(quick("drq")).load(bad)
+    (ck / "state.json").write_text("{not json")
+    with pytest.raises(checkpoint.CheckpointError, match="unreadable"):
+        HTARADrQ(quick("drq")).load(bad)
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
+        checkpoint.resolve(tmp_path / "nothing")
+
+
+def test_train_and_eval_from_the_command_line(tmp_path):
+    run = tmp_path / "cli"
+    sets = ["--set", "height=16", "--set", "width=24", "--set", "batch_size=8", "--set", "seed_steps=60",
+            "--set", "eval_every=100", "--set", "eval_episodes=2", "--set", "checkpoint_every=100",
+            "--set", "net.filters=8", "--set", "net.lstm_hidden=16", "--set", "net.hidden=32",
+            "--set", "net.strides=[2,1,1,1]"]
+    def navctl(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([NAVCTL, *args], capture_output=True, text=True, timeout=600)
+
+    proc = navctl("train", "--algo", "htaradrq", "--env", "open", "--steps", "150", "--out", str(run), *sets)
+    assert proc.returncode == 0, proc.stderr
+    assert "eval @ 100" in proc.stdout and "replay:" in proc.stdout
+    proc = navctl("eval", "--checkpoint", str(run), "--env", "open", "--episodes", "3", "--json",
+                  "--out", str(tmp_path / "eval.json"))
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert {"success_rate", "collision_rate", "timeout_rate", "mean_collision_steps", "episodes"} <= set(doc)
+    assert doc["episodes"] == 3 and doc["algo"] == "htaradrq"
+    proc = navctl("eval", "--checkpoint", str(tmp_path / "none"), "--env", "open")
+    assert proc.returncode == 2 and "no checkpoint" in proc.stderr
+    # the figures
+    greedy = tmp_path / "greedy.json"
+    assert navctl("env", "rollout", "--env", "open", "--episodes", "2", "--height", "16", "--width", "24",
+                  "--out", str(greedy)).returncode == 0
+    for args in (("curves", str(run), "--baseline", str(greedy)), ("bars", str(tmp_path / "eval.json"), str(greedy)),
+                 ("attention", "--checkpoint", str(run), "--env", "open")):
+        png = tmp_path / f"{args[0]}.png"
+        proc = navctl("plot", *args, "--out", str(png))
+        assert proc.returncode == 0, proc.stderr
+        assert png.read_bytes()[:4] == b"\x89PNG"
+    proc = navctl("plot", "curves", str(tmp_path), "--out", str(tmp_path / "x.png"))
+    assert proc.returncode == 2 and "not a training run" in proc.stderr
+
+
+@pytest.mark.parametrize("algo,steps", [("sac", 1500), ("htaradrq", 2000)])
+def test_learns_to_reach_the_goal_without_obstacles(tmp_path, algo, steps):
+    """The learning test: on the open field each reaches the goal in >= 90 %
+    of 20 evaluation episodes within a budget of minutes."""
+    cfg = preset("cpu", algo, height=16, width=24, batch_size=32, total_steps=steps, seed_steps=500,
+                 eval_every=10 ** 9, checkpoint_every=10 ** 9, lr_sub=1e-3, lr_master=1e-3,
+                 eps_decay_steps=1000, net={**TINY_NET, "hidden": 64, "master_hidden": 64})
+    algo_state = train_serial(cfg, "open", tmp_path / algo, seed=0, log=quiet)
+    from navctl.common.env import UAVNavEnv
+
+    env = UAVNavEnv("open", height=16, width=24)
+    result = evaluate(algo_state, env, 20)
+    env.close()
+    assert result.success_rate >= 0.9, result
