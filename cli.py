@@ -182,11 +182,11 @@ def train(algo: str = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, ht
         overrides["total_steps"] = steps
     try:
         if resume:
-            cfg = checkpoint.config_of(out)
-            if overrides:
-                from dataclasses import replace
+            if "net" in overrides:
+                _fail("--resume keeps the run's networks: net.* cannot change")
+            from dataclasses import replace
 
-                cfg = replace(cfg, **{k: v for k, v in overrides.items() if k != "net"})
+            cfg = replace(checkpoint.config_of(out), **overrides)
         else:
             cfg = make_preset(preset, algo, **overrides)
         _make_env(env, 8, 8, 0).close()  # a bad scene name fails here, before any work
@@ -194,7 +194,7 @@ def train(algo: str = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, ht
         _fail(str(e))
     stopping = {"flag": False}
 
-    def handler(signum, frame):  # finish the step in flight, checkpoint, exit
+    def handler(signum, frame):  # finish the episode in flight, checkpoint, exit
         stopping["flag"] = True
 
     signal.signal(signal.SIGINT, handler)

@@ -66,3 +66,11 @@ def test_bad_arguments_exit_2_with_a_clear_message(args, message):
     proc = navctl(*args, check=False)
     assert proc.returncode == 2 and message in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_bench_learner_writes_update_rates(tmp_path):
+    out = tmp_path / "learner.json"
+    proc = navctl("bench", "learner", "--preset", "cpu", "--algo", "htaradrq", "--seconds", "1", "--json", str(out))
+    assert "sub-policy updates/s" in proc.stdout and "batch 32, 36x64" in proc.stdout
+    row = json.loads(out.read_text())["results"][0]
+    assert row["sub_updates_per_s"] > 0 and row["master_updates_per_s"] > 0 and row["averaged_k"] == 5

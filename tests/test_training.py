@@ -158,3 +158,29 @@ def test_learns_to_reach_the_goal_without_obstacles(tmp_path, algo, steps):
     result = evaluate(algo_state, env, 20)
     env.close()
     assert result.success_rate >= 0.9, result
+
+
+def test_sigint_checkpoints_and_resume_continues(tmp_path):
+    import signal
+    import time
+
+    run = tmp_path / "int"
+    sets = ["--set", "height=16", "--set", "width=24", "--set", "seed_steps=100000",
+            "--set", "net.filters=8", "--set", "net.strides=[2,1,1,1]", "--set", "eval_every=100000"]
+    proc = subprocess.Popen([NAVCTL, "train", "--algo", "sac", "--env", "open", "--steps", "100000",
+                             "--out", str(run), *sets], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (run / "metrics.jsonl").exists() or (run / "metrics.jsonl").stat().st_size == 0:
+        assert time.time() < deadline and proc.poll() is None
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    state = checkpoint.read_state(run)
+    steps = state["state"]["counters"]["env_steps"]
+    assert 0 < steps < 100000
+    proc = subprocess.run([NAVCTL, "train", "--resume", "--out", str(run), "--steps", str(steps + 50)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert f"at step {steps}" in proc.stdout
+    assert checkpoint.read_state(run)["state"]["counters"]["env_steps"] >= steps + 50
