@@ -177,6 +177,8 @@ def train(algo: str = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, ht
     from navctl.common.config import preset as make_preset
     from navctl.learner.serial import train_serial
 
+    if not serial:
+        _fail("only the serial loop exists so far: distributed training is the next issue")
     overrides = _parse_sets(sets)
     if steps is not None:
         overrides["total_steps"] = steps
