@@ -1,0 +1,379 @@
+"""The wire protocol: every key expression, message schema and QoS choice of
+the navctl bus lives here, and nowhere else writes a key string.
+
+Messages are msgpack maps with a schema version `v` and a `kind`. Arrays
+travel as {"dtype", "shape", "data"} with raw little-endian bytes (never
+pickle, never msgpack-numpy, which can call pickle.loads). Weights travel as
+safetensors bytes with a monotonically increasing version.
+
+`decode` is written for hostile input: a payload that is too large, not
+msgpack, of another schema version or kind, missing a field, of the wrong
+type, with non-finite floats or with inconsistent shapes raises
+`ProtocolError` naming the problem, so a long-running process can count it,
+log it now and then, and go on.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, fields
+from typing import Any
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+ROOT = "navctl"
+MAX_MESSAGE_BYTES = 64 * 2 ** 20          # transitions, stats, status
+MAX_WEIGHTS_BYTES = 512 * 2 ** 20         # the paper preset's networks are ~10 MB
+MAX_FRAME_PIXELS = 1024 * 1024
+NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")  # run, actor and vehicle ids: no key-expression syntax
+
+
+class ProtocolError(ValueError):
+    """A message that must be rejected, with the reason in words."""
+
+
+def check_name(kind: str, name: str) -> str:
+    if not isinstance(name, str) or not NAME.match(name):
+        raise ProtocolError(f"{kind} id {name!r} must be 1-64 letters, digits, '_' or '-'")
+    return name
+
+
+# ---------------------------------------------------------------------------
+# key expressions
+
+
+class Keys:
+    """Key expressions of one training run."""
+
+    def __init__(self, run: str):
+        self.run = check_name("run", run)
+        self.base = f"{ROOT}/{run}"
+
+    def experience(self, actor: str) -> str:
+        return f"{self.base}/experience/{check_name('actor', actor)}"
+
+    @property
+    def experience_all(self) -> str:
+        return f"{self.base}/experience/*"
+
+    @property
+    def weights(self) -> str:
+        return f"{self.base}/weights"
+
+    def stats(self, actor: str) -> str:
+        return f"{self.base}/stats/{check_name('actor', actor)}"
+
+    @property
+    def stats_all(self) -> str:
+        return f"{self.base}/stats/*"
+
+    @property
+    def learner_status(self) -> str:
+        return f"{self.base}/learner/status"
+
+    @property
+    def alive_learner(self) -> str:
+        return f"{self.base}/alive/learner"
+
+    def alive_actor(self, actor: str) -> str:
+        return f"{self.base}/alive/actor/{check_name('actor', actor)}"
+
+    @property
+    def alive_actors(self) -> str:
+        return f"{self.base}/alive/actor/*"
+
+
+def actor_of(key: str) -> str:
+    """The actor id at the end of an experience, stats or liveliness key."""
+    return check_name("actor", str(key).rsplit("/", 1)[-1])
+
+
+# ---------------------------------------------------------------------------
+# QoS
+
+
+@dataclass(frozen=True)
+class Qos:
+    """Zenoh publication settings, by name so this module needs no zenoh import."""
+
+    priority: str      # a zenoh.Priority member
+    congestion: str    # a zenoh.CongestionControl member
+    express: bool
+
+
+QOS: dict[str, Qos] = {
+    # experience batches are numbered: BLOCK keeps the actor from outrunning
+    # the bus, and a gap in sequence numbers shows what was lost anyway
+    "experience": Qos("DATA", "BLOCK", False),
+    # the newest weights replace older ones: dropping a stale copy is harmless
+    "weights": Qos("DATA_HIGH", "DROP", False),
+    "stats": Qos("DATA_LOW", "DROP", True),
+    "learner_status": Qos("DATA_LOW", "DROP", True),
+}
+
+
+def zenoh_qos(kind: str) -> dict[str, Any]:
+    """Keyword arguments for `session.declare_publisher` for a message kind."""
+    import zenoh
+
+    q = QOS[kind]
+    return {"priority": getattr(zenoh.Priority, q.priority),
+            "congestion_control": getattr(zenoh.CongestionControl, q.congestion), "express": q.express}
+
+
+# ---------------------------------------------------------------------------
+# arrays
+
+
+def pack_array(a: np.ndarray) -> dict[str, Any]:
+    a = np.ascontiguousarray(a)
+    if a.dtype.byteorder == ">":
+        a = a.astype(a.dtype.newbyteorder("<"))
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def unpack_array(obj: Any, name: str, dtype: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """Decode and check an array: exact dtype, the given rank, every fixed
+    dimension as given (None = any size), finite if floating point."""
+    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+        raise ProtocolError(f"{name}: not an array (want keys dtype, shape, data)")
+    want = np.dtype(dtype)
+    if obj["dtype"] != want.str:
+        raise ProtocolError(f"{name}: dtype {obj['dtype']!r}, expected {want.str!r}")
+    dims = obj["shape"]
+    if (not isinstance(dims, list) or len(dims) != len(shape)
+            or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in dims)):
+        raise ProtocolError(f"{name}: shape {dims!r} is not {len(shape)} non-negative integers")
+    for d, w in zip(dims, shape):
+        if w is not None and d != w:
+            want_shape = "(" + ", ".join("*" if x is None else str(x) for x in shape) + ")"
+            raise ProtocolError(f"{name}: shape {tuple(dims)}, expected {want_shape}")
+    data = obj["data"]
+    if not isinstance(data, bytes) or len(data) != int(np.prod(dims, dtype=np.int64)) * want.itemsize:
+        raise ProtocolError(f"{name}: {len(data) if isinstance(data, bytes) else type(data).__name__} "
+                            f"bytes of data do not fill shape {tuple(dims)} of {want.str}")
+    arr = np.frombuffer(data, dtype=want).reshape(dims)
+    if want.kind == "f" and not np.all(np.isfinite(arr)):
+        raise ProtocolError(f"{name}: non-finite values")
+    return arr
+
+
+# ---------------------------------------------------------------------------
+# messages
+
+
+@dataclass
+class Experience:
+    """One chunk of an actor's stream. Observations carry actor-local ids
+    (counting from 0 per incarnation) and the id of the previous observation
+    of their episode (-1 at a start), so the learner can rebuild windows
+    across chunks; transitions refer to observations by those ids."""
+
+    actor: str
+    incarnation: str
+    seq: int                   # per incarnation, from 0: a gap is a lost batch
+    policy_version: int        # weights the actor acted with
+    obs_ids: np.ndarray        # (n,) int64
+    prev_ids: np.ndarray       # (n,) int64, -1 at an episode start
+    frames: np.ndarray         # (n, H, W) uint8
+    states: np.ndarray         # (n, 3) float32
+    sub_obs: np.ndarray        # (m,) int64
+    sub_next: np.ndarray       # (m,) int64
+    sub_policy: np.ndarray     # (m,) int8: which sub-policy acted
+    action: np.ndarray         # (m, 1) float32 in [-1, 1]
+    reward: np.ndarray         # (m,) float32
+    terminated: np.ndarray     # (m,) bool
+    truncated: np.ndarray      # (m,) bool
+    master_obs: np.ndarray     # (k,) int64
+    master_next: np.ndarray    # (k,) int64
+    choice: np.ndarray         # (k,) int8
+    master_reward: np.ndarray  # (k,) float32, Eq. 8
+    master_terminated: np.ndarray
+    master_truncated: np.ndarray
+    master_steps: np.ndarray   # (k,) int16
+
+    kind = "experience"
+
+
+_EXPERIENCE_ARRAYS: dict[str, tuple[str, tuple]] = {
+    "obs_ids": ("<i8", (None,)), "prev_ids": ("<i8", (None,)), "frames": ("|u1", (None, None, None)),
+    "states": ("<f4", (None, 3)), "sub_obs": ("<i8", (None,)), "sub_next": ("<i8", (None,)),
+    "sub_policy": ("|i1", (None,)), "action": ("<f4", (None, 1)), "reward": ("<f4", (None,)),
+    "terminated": ("|b1", (None,)), "truncated": ("|b1", (None,)), "master_obs": ("<i8", (None,)),
+    "master_next": ("<i8", (None,)), "choice": ("|i1", (None,)), "master_reward": ("<f4", (None,)),
+    "master_terminated": ("|b1", (None,)), "master_truncated": ("|b1", (None,)),
+    "master_steps": ("<i2", (None,)),
+}
+
+
+@dataclass
+class Weights:
+    version: int
+    algo: str
+    tensors: bytes  # safetensors
+
+    kind = "weights"
+
+
+@dataclass
+class ActorStats:
+    actor: str
+    incarnation: str
+    host: str
+    pid: int
+    env: str
+    episodes: int
+    env_steps: int
+    successes: int
+    collisions: int
+    timeouts: int
+    mean_return: float
+    steps_per_s: float
+    applied_version: int
+    restarts: int
+
+    kind = "stats"
+
+
+@dataclass
+class LearnerStatus:
+    run: str
+    algo: str
+    version: int
+    updates: int
+    env_steps: int
+    replay_fill: float
+    updates_per_s: float
+    ingest_per_s: float
+    lost_batches: int
+    stale_dropped: int
+    rejected: int
+    policy_lag: float
+
+    kind = "learner_status"
+
+
+MESSAGES = {cls.kind: cls for cls in (Experience, Weights, ActorStats, LearnerStatus)}
+_LIMITS = {"weights": MAX_WEIGHTS_BYTES}
+
+
+def encode(msg: Experience | Weights | ActorStats | LearnerStatus) -> bytes:
+    body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": msg.kind}
+    for f in fields(msg):
+        value = getattr(msg, f.name)
+        body[f.name] = pack_array(value) if isinstance(value, np.ndarray) else value
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _field(body: dict, name: str, kind: str) -> Any:
+    if name not in body:
+        raise ProtocolError(f"{kind}: missing field {name!r}")
+    return body[name]
+
+
+def _typed(value: Any, name: str, typ: type, lo: float | None = None) -> Any:
+    ok = isinstance(value, typ) and not (typ in (int, float) and isinstance(value, bool))
+    if typ is float and isinstance(value, int) and not isinstance(value, bool):
+        value, ok = float(value), True
+    if not ok:
+        raise ProtocolError(f"{name}: expected {typ.__name__}, got {type(value).__name__}")
+    if typ is float and not np.isfinite(value):
+        raise ProtocolError(f"{name}: non-finite value")
+    if lo is not None and value < lo:
+        raise ProtocolError(f"{name}: {value} is below {lo}")
+    return value
+
+
+def decode(payload: bytes | bytearray | memoryview, kind: str) -> Any:
+    """Bytes off the bus -> a checked message of `kind`, or ProtocolError."""
+    if kind not in MESSAGES:
+        raise ValueError(f"unknown message kind {kind!r}")
+    limit = _LIMITS.get(kind, MAX_MESSAGE_BYTES)
+    raw = bytes(payload)
+    if len(raw) > limit:
+        raise ProtocolError(f"{kind}: {len(raw)} bytes, more than the {limit} allowed")
+    try:
+        body = msgpack.unpackb(raw, raw=False, strict_map_key=True, max_bin_len=limit, max_str_len=4096,
+                               max_array_len=64, max_map_len=64, max_ext_len=0)
+    except Exception as e:  # msgpack raises several types for broken input
+        raise ProtocolError(f"{kind}: not msgpack ({type(e).__name__}: {e})") from None
+    if not isinstance(body, dict):
+        raise ProtocolError(f"{kind}: top level is a {type(body).__name__}, not a map")
+    if body.get("v") != SCHEMA_VERSION:
+        raise ProtocolError(f"{kind}: schema version {body.get('v')!r}, this navctl speaks {SCHEMA_VERSION}")
+    if body.get("kind") != kind:
+        raise ProtocolError(f"expected a {kind} message, got kind {body.get('kind')!r}")
+    cls = MESSAGES[kind]
+    values: dict[str, Any] = {}
+    for f in fields(cls):
+        value = _field(body, f.name, kind)
+        if kind == "experience" and f.name in _EXPERIENCE_ARRAYS:
+            dtype, shape = _EXPERIENCE_ARRAYS[f.name]
+            values[f.name] = unpack_array(value, f.name, dtype, shape)
+        elif f.type in ("int", int):
+            values[f.name] = _typed(value, f.name, int, 0)
+        elif f.type in ("float", float):
+            values[f.name] = _typed(value, f.name, float)
+        elif f.type in ("bytes", bytes):
+            values[f.name] = _typed(value, f.name, bytes)
+        else:
+            values[f.name] = _typed(value, f.name, str)
+    for name in ("actor", "incarnation"):
+        if name in values:
+            check_name(name, values[name])
+    msg = cls(**values)
+    if isinstance(msg, Experience):
+        _check_experience(msg)
+    if isinstance(msg, Weights):
+        _check_safetensors(msg.tensors)
+    return msg
+
+
+def _check_experience(m: Experience) -> None:
+    n = len(m.obs_ids)
+    for name in ("prev_ids", "frames", "states"):
+        if len(getattr(m, name)) != n:
+            raise ProtocolError(f"experience: {name} has {len(getattr(m, name))} rows, obs_ids {n}")
+    if n and m.frames.shape[1] * m.frames.shape[2] > MAX_FRAME_PIXELS:
+        raise ProtocolError(f"experience: frames of {m.frames.shape[1]}x{m.frames.shape[2]} are too large")
+    groups = {"sub": ("sub_obs", "sub_next", "sub_policy", "action", "reward", "terminated", "truncated"),
+              "master": ("master_obs", "master_next", "choice", "master_reward", "master_terminated",
+                         "master_truncated", "master_steps")}
+    for group, names in groups.items():
+        rows = {len(getattr(m, x)) for x in names}
+        if len(rows) != 1:
+            raise ProtocolError(f"experience: the {group} arrays disagree in length ({sorted(rows)})")
+    if np.any(np.abs(m.action) > 1.0):
+        raise ProtocolError("experience: actions outside [-1, 1]")
+    if np.any(m.sub_policy < 0) or np.any(m.choice < 0):
+        raise ProtocolError("experience: negative sub-policy index")
+    if np.any(m.master_steps < 1):
+        raise ProtocolError("experience: master segments must span at least one step")
+    if np.any(m.obs_ids < 0) or np.any((m.prev_ids >= m.obs_ids) | (m.prev_ids < -1)):
+        raise ProtocolError("experience: ids must be >= 0 and a predecessor's id smaller (or -1)")
+
+
+def _check_safetensors(data: bytes) -> None:
+    """The header of a safetensors blob parses and every tensor lies inside it."""
+    if len(data) < 8:
+        raise ProtocolError("weights: safetensors blob shorter than its header length")
+    n = int.from_bytes(data[:8], "little")
+    if n > min(len(data) - 8, 16 * 2 ** 20):
+        raise ProtocolError("weights: safetensors header length out of range")
+    try:
+        header = json.loads(data[8:8 + n])
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ProtocolError(f"weights: safetensors header is not JSON ({e})") from None
+    body = len(data) - 8 - n
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        try:
+            start, end = info["data_offsets"]
+        except (TypeError, KeyError, ValueError):
+            raise ProtocolError(f"weights: tensor {name!r} has no data offsets") from None
+        if not (isinstance(start, int) and isinstance(end, int) and 0 <= start <= end <= body):
+            raise ProtocolError(f"weights: tensor {name!r} lies outside the blob")

@@ -1,0 +1,150 @@
+"""The wire protocol: round trips, key expressions, and hostile input."""
+
+from __future__ import annotations
+
+import re
+
+import msgpack
+import numpy as np
+import pytest
+from safetensors.torch import save
+
+from navctl.common import protocol as P
+from navctl.common.config import preset
+from navctl.common.networks import SubPolicy
+
+
+def experience(n=6, m=5, k=1, h=36, w=64, seed=0) -> P.Experience:
+    rng = np.random.default_rng(seed)
+    ids = np.arange(10, 10 + n, dtype=np.int64)
+    prev = np.concatenate([[-1], ids[:-1]]).astype(np.int64)
+    return P.Experience(
+        actor="actor-0", incarnation="a1b2", seq=3, policy_version=7, obs_ids=ids, prev_ids=prev,
+        frames=rng.integers(0, 256, (n, h, w), dtype=np.uint8), states=rng.random((n, 3), dtype=np.float32),
+        sub_obs=ids[:m], sub_next=ids[1:m + 1], sub_policy=np.zeros(m, np.int8),
+        action=rng.uniform(-1, 1, (m, 1)).astype(np.float32), reward=rng.normal(size=m).astype(np.float32),
+        terminated=np.zeros(m, bool), truncated=np.zeros(m, bool), master_obs=ids[:k], master_next=ids[m:m + k],
+        choice=np.ones(k, np.int8), master_reward=np.ones(k, np.float32), master_terminated=np.zeros(k, bool),
+        master_truncated=np.zeros(k, bool), master_steps=np.full(k, 5, np.int16))
+
+
+def weights() -> P.Weights:
+    cfg = preset("cpu", "drq")
+    sd = {k: v.contiguous() for k, v in SubPolicy(cfg.net, cfg.algo).state_dict().items()}
+    return P.Weights(version=4, algo="drq", tensors=save(sd))
+
+
+def stats() -> P.ActorStats:
+    return P.ActorStats(actor="actor-1", incarnation="x9", host="h", pid=42, env="A", episodes=3, env_steps=90,
+                        successes=1, collisions=2, timeouts=0, mean_return=1.5, steps_per_s=800.0,
+                        applied_version=4, restarts=0)
+
+
+def status() -> P.LearnerStatus:
+    return P.LearnerStatus(run="r", algo="htaradrq", version=9, updates=100, env_steps=120, replay_fill=0.1,
+                           updates_per_s=9.5, ingest_per_s=20.0, lost_batches=0, stale_dropped=0, rejected=2,
+                           policy_lag=1.5)
+
+
+def test_round_trips():
+    e = experience()
+    back = P.decode(P.encode(e), "experience")
+    for name in ("obs_ids", "frames", "states", "action", "master_steps"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(e, name))
+    assert back.seq == 3 and back.actor == "actor-0"
+    w = weights()
+    assert P.decode(P.encode(w), "weights").tensors == w.tensors
+    assert P.decode(P.encode(stats()), "stats") == stats()
+    assert P.decode(P.encode(status()), "learner_status") == status()
+
+
+def test_keys_are_built_here_and_ids_checked():
+    k = P.Keys("run1")
+    assert k.experience("actor-3") == "navctl/run1/experience/actor-3"
+    assert k.experience_all == "navctl/run1/experience/*"
+    assert k.weights == "navctl/run1/weights" and k.alive_actor("a") == "navctl/run1/alive/actor/a"
+    assert P.actor_of(k.stats("actor-9")) == "actor-9"
+    for bad in ("", "a/b", "*", "a b", "x" * 65, "$"):
+        with pytest.raises(P.ProtocolError, match="must be 1-64"):
+            P.Keys(bad)
+    assert set(P.QOS) == {"experience", "weights", "stats", "learner_status"}
+    qos = P.zenoh_qos("experience")
+    import zenoh
+
+    assert qos["congestion_control"] == zenoh.CongestionControl.BLOCK and qos["express"] is False
+
+
+def _body(msg) -> dict:
+    return msgpack.unpackb(P.encode(msg), raw=False)
+
+
+def _pack(body: dict) -> bytes:
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def bad_payloads() -> list[tuple[str, bytes, str, str]]:
+    good = _body(experience())
+    cases = [("random bytes", b"\x93\xff\x00garbage", "experience", "not msgpack"),
+             ("truncated", P.encode(experience())[:100], "experience", "not msgpack"),
+             ("not a map", _pack([1, 2, 3]), "experience", "not a map"),
+             ("huge", b"\x00" * (P.MAX_MESSAGE_BYTES + 1), "experience", "more than"),
+             ("wrong kind", P.encode(stats()), "experience", "expected a experience"),
+             ("bad weights blob", P.encode(P.Weights(1, "drq", b"\x10" + b"\x00" * 20)), "weights",
+              "safetensors")]
+
+    def variant(label: str, match: str, **changes):
+        body = {**good, **changes}
+        cases.append((label, _pack(body), "experience", match))
+
+    variant("old version", "schema version 0", v=0)
+    body = dict(good)
+    del body["seq"]
+    cases.append(("missing seq", _pack(body), "experience", "missing field 'seq'"))
+    variant("seq as string", "seq: expected int", seq="3")
+    variant("negative seq", "below 0", seq=-1)
+    variant("bad actor id", "must be 1-64", actor="a/b")
+    nan_states = experience().states.copy()
+    nan_states[0, 1] = np.nan
+    variant("nan states", "states: non-finite", states=P.pack_array(nan_states))
+    variant("wrong dtype", "dtype '<f8'", states=P.pack_array(experience().states.astype(np.float64)))
+    variant("wrong state width", "shape (6, 4)", states=P.pack_array(np.zeros((6, 4), np.float32)))
+    variant("frames rank", "not 3 non-negative", frames=P.pack_array(np.zeros((6, 36), np.uint8)))
+    short = P.pack_array(experience().frames)
+    short["data"] = short["data"][:-1]
+    variant("short data", "do not fill", frames=short)
+    variant("rows disagree", "frames has 5 rows", frames=P.pack_array(experience().frames[:5]))
+    variant("sub lengths", "sub arrays disagree", reward=P.pack_array(np.zeros(4, np.float32)))
+    variant("action range", "outside [-1, 1]", action=P.pack_array(np.full((5, 1), 2.0, np.float32)))
+    variant("bad predecessor", "predecessor", prev_ids=P.pack_array(np.arange(10, 16, dtype=np.int64)))
+    variant("zero-step segment", "at least one step", master_steps=P.pack_array(np.zeros(1, np.int16)))
+    variant("huge frames", "too large", frames=P.pack_array(np.zeros((6, 1100, 1000), np.uint8)),
+            states=P.pack_array(np.zeros((6, 3), np.float32)))
+    return cases
+
+
+@pytest.mark.parametrize("label,payload,kind,match", bad_payloads(), ids=[c[0] for c in bad_payloads()])
+def test_bad_messages_are_rejected_with_a_reason(label, payload, kind, match):
+    with pytest.raises(P.ProtocolError, match=re.escape(match)):
+        P.decode(payload, kind)
+
+
+def test_mutated_bytes_never_escape_as_anything_but_protocol_errors():
+    """10,000 random corruptions of valid messages: each decodes to a valid
+    message or raises ProtocolError, nothing else."""
+    rng = np.random.default_rng(0)
+    originals = [P.encode(experience(n=3, m=2, h=8, w=8)), P.encode(stats()), P.encode(status())]
+    kinds = ["experience", "stats", "learner_status"]
+    outcomes = {"ok": 0, "rejected": 0}
+    for i in range(10_000):
+        j = i % 3
+        raw = bytearray(originals[j])
+        for _ in range(int(rng.integers(1, 4))):
+            raw[int(rng.integers(len(raw)))] = int(rng.integers(256))
+        if rng.random() < 0.2:
+            raw = raw[: int(rng.integers(len(raw)))]
+        try:
+            P.decode(bytes(raw), kinds[j])
+            outcomes["ok"] += 1
+        except P.ProtocolError:
+            outcomes["rejected"] += 1
+    assert outcomes["rejected"] > 5_000 and sum(outcomes.values()) == 10_000
