@@ -1,0 +1,69 @@
+"""Real Zenoh sessions in separate processes on loopback, carrying protocol messages."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+
+import zenoh
+
+from navctl.common import protocol as P
+from navctl.common.bus import free_tcp_endpoint, open_session
+from test_protocol import experience
+
+
+def _listener(endpoint: str, run: str, expect: int, out: "mp.Queue") -> None:
+    """Listen, count liveliness of actors, decode `expect` experience batches."""
+    session = open_session(listen=[endpoint])
+    keys = P.Keys(run)
+    alive = session.liveliness().declare_subscriber(keys.alive_actors, history=True)
+    sub = session.declare_subscriber(keys.experience_all)
+    out.put("ready")
+    seqs, rejected, actors = [], 0, set()
+    deadline = time.time() + 30
+    while len(seqs) + rejected < expect and time.time() < deadline:
+        s = sub.try_recv()
+        token = alive.try_recv()
+        if token is not None and token.kind == zenoh.SampleKind.PUT:
+            actors.add(P.actor_of(token.key_expr))
+        if s is None:
+            time.sleep(0.005)
+            continue
+        try:
+            msg = P.decode(s.payload.to_bytes(), "experience")
+            seqs.append((P.actor_of(s.key_expr), msg.seq, int(msg.frames.sum())))
+        except P.ProtocolError:
+            rejected += 1
+    out.put({"seqs": seqs, "rejected": rejected, "actors": sorted(actors)})
+    session.close()
+
+
+def test_experience_crosses_processes_and_bad_payloads_are_rejected():
+    endpoint = free_tcp_endpoint()
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    proc = ctx.Process(target=_listener, args=(endpoint, "t1", 25, out), daemon=True)
+    proc.start()
+    assert out.get(timeout=60) == "ready"
+    session = open_session(connect=[endpoint])
+    keys = P.Keys("t1")
+    token = session.liveliness().declare_token(keys.alive_actor("actor-7"))
+    pub = session.declare_publisher(keys.experience("actor-7"), **P.zenoh_qos("experience"))
+    time.sleep(0.5)  # let the sessions meet
+    sums = []
+    for seq in range(20):
+        e = experience(seed=seq)
+        e.seq = seq
+        sums.append(int(e.frames.sum()))
+        pub.put(P.encode(e))
+    for junk in (b"", b"\x00\x01", P.encode(P.Weights(1, "drq", b"12345678")), b"\xc1" * 50, b"{}"):
+        pub.put(junk)
+    result = out.get(timeout=60)
+    proc.join(timeout=30)
+    del token
+    session.close()
+    assert [s for _, s, _ in result["seqs"]] == list(range(20))
+    assert [x for *_, x in result["seqs"]] == sums  # the frames arrived intact
+    assert {a for a, _, _ in result["seqs"]} == {"actor-7"}
+    assert result["rejected"] == 5
+    assert result["actors"] == ["actor-7"]
