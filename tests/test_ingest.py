@@ -1,0 +1,127 @@
+"""Experience batches from several actors into the replay; the rate limiter."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from navctl.common import protocol as P
+from navctl.common.config import preset
+from navctl.learner.ingest import Ingest, RateLimiter
+from navctl.learner.replay import Replay
+from test_learning import TINY_NET
+
+
+class FakeActor:
+    """An actor's stream: episodes of `length` steps, frames encoding
+    (actor, episode, step), cut into batches of `per_batch` transitions."""
+
+    def __init__(self, name: str, actor_code: int, length: int = 7, incarnation: str = "i0"):
+        self.name, self.code, self.length, self.incarnation = name, actor_code, length, incarnation
+        self.next_id, self.seq, self.episode, self.t, self.prev = 0, 0, 0, 0, -1
+        self.version = 0
+
+    def batch(self, per_batch: int) -> P.Experience:
+        obs, prev, frames, sub = [], [], [], []
+        for _ in range(per_batch):
+            if self.prev == -1:  # episode start observation
+                obs.append(self.next_id), prev.append(-1), frames.append(self._frame())
+                self.prev, self.next_id = self.next_id, self.next_id + 1
+            self.t += 1
+            oid = self.next_id
+            obs.append(oid), prev.append(self.prev), frames.append(self._frame())
+            done = self.t == self.length
+            sub.append((self.prev, oid, done))
+            self.next_id += 1
+            self.prev = -1 if done else oid
+            if done:
+                self.episode, self.t = self.episode + 1, 0
+        m = len(sub)
+        i8 = lambda xs: np.array(xs, np.int64)  # noqa: E731
+        msg = P.Experience(
+            actor=self.name, incarnation=self.incarnation, seq=self.seq, policy_version=self.version,
+            obs_ids=i8(obs), prev_ids=i8(prev), frames=np.stack(frames), states=np.zeros((len(obs), 3), np.float32),
+            sub_obs=i8([s[0] for s in sub]), sub_next=i8([s[1] for s in sub]), sub_policy=np.zeros(m, np.int8),
+            action=np.zeros((m, 1), np.float32), reward=np.ones(m, np.float32),
+            terminated=np.array([s[2] for s in sub]), truncated=np.zeros(m, bool),
+            master_obs=i8([sub[0][0]]), master_next=i8([sub[-1][1]]), choice=np.zeros(1, np.int8),
+            master_reward=np.full(1, float(m), np.float32), master_terminated=np.zeros(1, bool),
+            master_truncated=np.zeros(1, bool), master_steps=np.full(1, m, np.int16))
+        self.seq += 1
+        return P.decode(P.encode(msg), "experience")  # exactly what the learner would see
+
+    def _frame(self) -> np.ndarray:
+        f = np.zeros((16, 24), np.uint8)
+        f[0, 0], f[0, 1], f[0, 2] = self.code, self.episode % 256, self.t
+        return f
+
+
+def make_ingest(algo="htaradrq", lag=None):
+    cfg = preset("cpu", algo, height=16, width=24, batch_size=8, net=TINY_NET)
+    return Ingest(Replay(cfg), cfg.effective_m, lag), cfg
+
+
+def test_windows_span_batches_and_never_mix_actors():
+    ingest, cfg = make_ingest()
+    a, b = FakeActor("a", 1), FakeActor("b", 2)
+    for _ in range(12):
+        for actor in (a, b):
+            ingest.insert(actor.batch(3), learner_version=0)
+    c = ingest.counts
+    assert c.transitions == 72 and c.lost == c.orphaned == c.broken_windows == 0
+    assert c.master_transitions == 24
+    batch = ingest.replay.sample(ingest.replay.sub[0], 64, np.random.default_rng(0))
+    for i in range(64):
+        tags = {(int(f[0, 0]), int(f[0, 1])) for f in batch.frames[i]}
+        assert len(tags) == 1  # one actor, one episode per window
+        steps = [int(f[0, 2]) for f in batch.frames[i]]
+        assert steps == sorted(steps) and steps[-1] - steps[0] <= 3
+        assert int(batch.next_frames[i, -1, 0, 2]) == steps[-1] + 1  # s' follows s
+
+
+def test_lost_duplicate_stale_and_new_incarnation_are_counted():
+    ingest, _ = make_ingest(lag=2)
+    a = FakeActor("a", 1)
+    ingest.insert(a.batch(3), 0)
+    a.batch(3)  # lost on the way
+    ingest.insert(a.batch(3), 0)
+    c = ingest.counts
+    # the batch after the gap starts from an observation that was lost: its first
+    # sub transition and its master segment are orphaned, its first window broken
+    assert c.lost == 1 and c.orphaned == 2 and c.broken_windows == 1
+    dup = a.batch(3)
+    ingest.insert(dup, 0)
+    assert ingest.insert(dup, 0) == 0 and c.duplicate == 1
+    a.version = 1
+    assert ingest.insert(a.batch(3), learner_version=4) == 0 and c.stale == 1
+    restarted = FakeActor("a", 1, incarnation="i1")  # the supervisor restarted it: seq and ids from 0
+    lost_before = c.lost
+    assert ingest.insert(restarted.batch(3), 0) == 3
+    assert c.lost == lost_before
+
+
+def test_wrong_frame_size_is_refused():
+    ingest, _ = make_ingest()
+    big = FakeActor("a", 1).batch(2)
+    big.frames = np.zeros((len(big.obs_ids), 36, 64), np.uint8)
+    with pytest.raises(ValueError, match="36x64 frames, the learner stores 16x24"):
+        ingest.insert(big, 0)
+
+
+@pytest.mark.parametrize("actors", [1, 4])
+def test_rate_limiter_holds_the_ratio_whatever_the_actor_count(actors):
+    lim = RateLimiter(ratio=1.0, min_inserts=100, slack=50)
+    rng = np.random.default_rng(actors)
+    inserts = updates = 0
+    for _ in range(20_000):  # actors offer 1-3 transitions each tick, the trainer tries 2 updates
+        for _ in range(actors):
+            n = int(rng.integers(1, 4))
+            if lim.may_insert(updates, inserts):
+                inserts += n
+        for _ in range(2):
+            if lim.may_update(updates, inserts):
+                updates += 1
+    assert inserts > 1000
+    assert abs(updates - (inserts - 100)) <= 50 + 3 * actors
+    free = RateLimiter(ratio=None)
+    assert free.may_update(10 ** 9, 0) and free.may_insert(0, 10 ** 9)
