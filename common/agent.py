@@ -13,6 +13,9 @@ from typing import Literal
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as load_tensors
+from safetensors.torch import save as save_tensors
 
 from navctl.common.config import TrainConfig
 from navctl.common.networks import Master, SubPolicy
@@ -46,6 +49,49 @@ class Agent:
         self.state = np.zeros(3, np.float32)
         self.k = 0
         self.segment_steps = 0
+
+    @staticmethod
+    def fresh(cfg: TrainConfig, seed: int = 0, device: torch.device | str = "cpu") -> "Agent":
+        """An agent with newly initialised networks (to be filled by weights)."""
+        subs = [SubPolicy(cfg.net, cfg.algo).to(device).eval() for _ in range(cfg.effective_m)]
+        master = Master(cfg.net, cfg.algo, cfg.n_sub_policies).to(device).eval() if cfg.algo.hierarchical else None
+        return Agent(cfg, subs, master, seed=seed, device=device)
+
+    def modules(self) -> dict[str, torch.nn.Module]:
+        """The acting networks by the names checkpoints and weight messages use."""
+        named: dict[str, torch.nn.Module] = {}
+        for k, sub in enumerate(self.subs):
+            named[f"sub{k}.critic"], named[f"sub{k}.actor"] = sub.critic, sub.actor
+        if self.master is not None:
+            named["master.net"] = self.master
+        return named
+
+    def weights_blob(self) -> bytes:
+        """The acting networks as safetensors bytes (what the learner broadcasts)."""
+        return save_tensors({f"{name}.{k}": v.detach().cpu().contiguous()
+                             for name, m in self.modules().items() for k, v in m.state_dict().items()})
+
+    def load_weights(self, blob: bytes) -> None:
+        """Replace the acting networks' weights from `weights_blob` bytes; a blob
+        that does not parse, lacks or adds a tensor, has a wrong shape or a
+        non-finite value raises ValueError and changes nothing."""
+        try:
+            tensors = load_tensors(blob)
+        except (SafetensorError, ValueError, RuntimeError) as e:
+            raise ValueError(f"weights do not parse as safetensors: {e}") from None
+        wanted = {f"{name}.{k}": v for name, m in self.modules().items() for k, v in m.state_dict().items()}
+        if set(tensors) != set(wanted):
+            missing, extra = sorted(set(wanted) - set(tensors)), sorted(set(tensors) - set(wanted))
+            raise ValueError(f"weights do not match these networks: missing {missing[:3]}, extra {extra[:3]}")
+        for key, v in tensors.items():
+            if v.shape != wanted[key].shape or v.dtype != wanted[key].dtype:
+                raise ValueError(f"weights: {key} is {tuple(v.shape)} {v.dtype}, expected "
+                                 f"{tuple(wanted[key].shape)} {wanted[key].dtype}")
+            if v.is_floating_point() and not torch.isfinite(v).all():
+                raise ValueError(f"weights: {key} has non-finite values")
+        with torch.no_grad():
+            for key, v in tensors.items():
+                wanted[key].copy_(v)
 
     def reset(self, obs: dict[str, np.ndarray]) -> None:
         """Episode start: the first frame fills the whole window."""

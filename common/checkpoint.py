@@ -25,7 +25,6 @@ from safetensors.torch import load_file, save_file
 
 from navctl.common.agent import Agent
 from navctl.common.config import TrainConfig
-from navctl.common.networks import Master, SubPolicy
 
 FORMAT = 1
 
@@ -144,18 +143,6 @@ def load(path: Path, modules: dict[str, torch.nn.Module], optimizers: dict[str, 
 def load_agent(path: Path, seed: int = 0, device: str = "cpu") -> Agent:
     """The acting networks of a checkpoint (sub-policies' trunk + actor, the
     master) as an Agent, without replay or optimisers: for eval and the pilot."""
-    from navctl.common.agent import Agent
-    from navctl.common.networks import Master, SubPolicy
-
-    cfg = config_of(path)
-    subs = [SubPolicy(cfg.net, cfg.algo).to(device) for _ in range(cfg.effective_m)]
-    master = Master(cfg.net, cfg.algo, cfg.n_sub_policies).to(device) if cfg.algo.hierarchical else None
-    modules: dict[str, torch.nn.Module] = {}
-    for k, sub in enumerate(subs):
-        modules[f"sub{k}.critic"], modules[f"sub{k}.actor"] = sub.critic, sub.actor
-    if master is not None:
-        modules["master.net"] = master
-    load(path, modules, {}, cfg)
-    for m in modules.values():
-        m.eval()
-    return Agent(cfg, subs, master, seed=seed, device=device)
+    agent = Agent.fresh(config_of(path), seed=seed, device=device)
+    load(path, agent.modules(), {}, agent.cfg)
+    return agent

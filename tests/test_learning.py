@@ -21,7 +21,7 @@ TINY_NET = {"filters": 8, "strides": (2, 1, 1, 1), "lstm_hidden": 16, "hidden": 
 
 
 def tiny(algo="htaradrq", **kw):
-    return preset("cpu", algo, height=16, width=24, batch_size=8, net=TINY_NET, **kw)
+    return preset("cpu", algo, **{"height": 16, "width": 24, "batch_size": 8, "net": TINY_NET, **kw})
 
 
 def batch_of(cfg, b=8, seed=0, terminated=None) -> Batch:
@@ -209,3 +209,30 @@ def test_master_chooses_every_n_steps():
 def test_to_u8_quantises_like_the_replay():
     d = np.array([[[0.0, 0.5, 1.0, 1.2]]], np.float32)
     assert to_u8(d).tolist() == [[0, 128, 255, 255]]
+
+
+def test_weights_blob_round_trip_and_refusals():
+    cfg = tiny("htaradrq")
+    src, dst = Agent.fresh(cfg, seed=1), Agent.fresh(cfg, seed=2)
+    torch.manual_seed(3)
+    src2 = Agent.fresh(cfg)
+    blob = src2.weights_blob()
+    dst.load_weights(blob)
+    for (name, a), b in zip(src2.modules().items(), dst.modules().values()):
+        for pa, pb in zip(a.state_dict().values(), b.state_dict().values()):
+            torch.testing.assert_close(pa, pb)
+    before = dst.weights_blob()
+    with pytest.raises(ValueError, match="do not parse"):
+        dst.load_weights(b"\\x00" * 30)
+    with pytest.raises(ValueError, match="do not match"):
+        dst.load_weights(Agent.fresh(tiny("drq")).weights_blob())
+    with pytest.raises(ValueError, match="expected"):
+        dst.load_weights(Agent.fresh(tiny("htaradrq", net={**TINY_NET, "hidden": 16})).weights_blob())
+    from safetensors.torch import load, save
+
+    t = load(blob)
+    t[next(iter(t))] = t[next(iter(t))].clone().fill_(float("nan"))
+    with pytest.raises(ValueError, match="non-finite"):
+        dst.load_weights(save(t))
+    assert dst.weights_blob() == before  # refused weights changed nothing
+    assert src.weights_blob() != blob
