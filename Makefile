@@ -1,14 +1,19 @@
 # The two set-up commands of the README. Each creates (or reuses) the virtual
 # environment in .venv, reinstalling it when pyproject.toml changes.
-#   make run   - the main job on its embedded default
+#   make run   - the main job on its embedded default: HTARADrQ on scene A,
+#                cpu preset, in runs/main (resumed if it exists; Ctrl-C stops
+#                it with a checkpoint, `make run` again continues)
 #   make test  - the test suite (what .ci/run calls)
+#   make demo  - the quick look: every scene flown by the baselines
 PYTHON ?= python3
 VENV ?= .venv
 # The CPU build of torch that lies on the build machines; override for a GPU host.
 TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: run test venv clean
+RUN_DIR ?= runs/main
+
+.PHONY: run test demo venv clean
 
 venv: $(STAMP)
 
@@ -19,6 +24,13 @@ $(STAMP): pyproject.toml
 	touch $@
 
 run: $(STAMP)
+	if [ -f $(RUN_DIR)/checkpoints/latest ]; then \
+		$(VENV)/bin/navctl train --resume --out $(RUN_DIR); \
+	else \
+		$(VENV)/bin/navctl train --algo htaradrq --env A --preset cpu --out $(RUN_DIR); \
+	fi
+
+demo: $(STAMP)
 	$(VENV)/bin/navctl demo
 
 test: $(STAMP)
