@@ -191,7 +191,9 @@ def train(algo: str = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, ht
             cfg = replace(checkpoint.config_of(out), **overrides)
         else:
             cfg = make_preset(preset, algo, **overrides)
-        _make_env(env, 8, 8, 0).close()  # a bad scene name fails here, before any work
+        from navctl.common.scenes import scene_spec
+
+        scene_spec(env)  # a bad scene name fails here, before any work
     except (ValueError, TypeError) as e:
         _fail(str(e))
     stopping = {"flag": False}
