@@ -367,6 +367,29 @@ def plot_attention(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c
 
 
 @app.command()
+def router(listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], help="endpoint(s) to listen on"),
+           connect: list[str] = typer.Option([], help="other routers to link with"),
+           zenoh_config: Optional[Path] = typer.Option(None, help="a Zenoh config file (auth, TLS, ACL)")) -> None:
+    """A Zenoh router (a Python session in router mode) for hosts without zenohd."""
+    import signal
+    import threading
+
+    from navctl.common.bus import open_session
+
+    done = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    try:
+        session = open_session("router", listen, connect, zenoh_config)
+    except Exception as e:  # zenoh reports bad endpoints and configs as generic errors
+        _fail(f"cannot start the router: {e}")
+    typer.echo(f"router {session.zid()} listening on {', '.join(listen)}" +
+               (f", linked to {', '.join(connect)}" if connect else ""))
+    done.wait()
+    session.close()
+
+
+@app.command()
 def demo(out: Path = typer.Option(Path("runs/demo"), "--out"),
          episodes: int = typer.Option(20, min=1)) -> None:
     """The README's main job for now: every scene flown by the greedy and the

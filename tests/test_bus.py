@@ -67,3 +67,44 @@ def test_experience_crosses_processes_and_bad_payloads_are_rejected():
     assert {a for a, _, _ in result["seqs"]} == {"actor-7"}
     assert result["rejected"] == 5
     assert result["actors"] == ["actor-7"]
+
+
+def test_router_command_carries_messages_between_clients():
+    import subprocess
+
+    from test_cli import NAVCTL
+
+    endpoint = free_tcp_endpoint()
+    proc = subprocess.Popen([NAVCTL, "router", "--listen", endpoint], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert "listening on" in proc.stdout.readline()
+        a = open_session("client", connect=[endpoint])
+        b = open_session("client", connect=[endpoint])
+        keys = P.Keys("routed")
+        sub = b.declare_subscriber(keys.stats_all)
+        time.sleep(0.5)
+        from test_protocol import stats
+
+        a.put(keys.stats("actor-1"), P.encode(stats()))
+        deadline, got = time.time() + 10, None
+        while got is None and time.time() < deadline:
+            got = sub.try_recv()
+            time.sleep(0.01)
+        assert got is not None and P.decode(got.payload.to_bytes(), "stats") == stats()
+        a.close()
+        b.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+    assert proc.returncode == 0
+
+
+def test_router_refuses_a_bad_endpoint():
+    import subprocess
+
+    from test_cli import NAVCTL
+
+    proc = subprocess.run([NAVCTL, "router", "--listen", "bogus/endpoint"], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and "cannot start the router" in proc.stderr
