@@ -33,7 +33,7 @@ class Metrics:
         self.file.write(json.dumps({"kind": kind, "step": step, "time": round(time.time(), 3), **values}) + "\n")
         self.file.flush()
         for k, v in values.items():
-            if isinstance(v, (int, float)) and v is not None:
+            if isinstance(v, (int, float)):
                 self.tb.add_scalar(f"{kind}/{k}", v, step)
 
     def add_update(self, out: dict[str, float] | None) -> None:
