@@ -75,6 +75,10 @@ class Keys:
         return f"{self.base}/learner/status"
 
     @property
+    def eval_reports(self) -> str:
+        return f"{self.base}/eval"
+
+    @property
     def alive_learner(self) -> str:
         return f"{self.base}/alive/learner"
 
@@ -111,7 +115,10 @@ QOS: dict[str, Qos] = {
     # the newest weights replace older ones: dropping a stale copy is harmless
     "weights": Qos("DATA_HIGH", "DROP", False),
     "stats": Qos("DATA_LOW", "DROP", True),
-    "learner_status": Qos("DATA_LOW", "DROP", True),
+    # the learner's status doubles as the actors' flow control (insert credit):
+    # it must not queue behind experience
+    "learner_status": Qos("INTERACTIVE_LOW", "DROP", True),
+    "eval": Qos("DATA_LOW", "BLOCK", False),
 }
 
 
@@ -211,8 +218,12 @@ _EXPERIENCE_ARRAYS: dict[str, tuple[str, tuple]] = {
 
 @dataclass
 class Weights:
+    """The acting networks. `config` (TrainConfig JSON) lets an actor that
+    knows nothing but the run name build matching networks."""
+
     version: int
     algo: str
+    config: str
     tensors: bytes  # safetensors
 
     kind = "weights"
@@ -252,15 +263,37 @@ class LearnerStatus:
     stale_dropped: int
     rejected: int
     policy_lag: float
+    epsilon: float      # the master's exploration rate actors should use now
+    insert_credit: int  # transitions the learner takes before it must update (flow control)
 
     kind = "learner_status"
 
 
-MESSAGES = {cls.kind: cls for cls in (Experience, Weights, ActorStats, LearnerStatus)}
+@dataclass
+class EvalReport:
+    """An evaluation actor's verdict on one weight version (Fig. 6 numbers);
+    mean_collision_steps is -1 when no episode crashed."""
+
+    actor: str
+    step: int
+    version: int
+    episodes: int
+    success_rate: float
+    collision_rate: float
+    timeout_rate: float
+    mean_collision_steps: float
+    mean_return: float
+    mean_steps: float
+
+    kind = "eval"
+
+
+Message = Experience | Weights | ActorStats | LearnerStatus | EvalReport
+MESSAGES = {cls.kind: cls for cls in (Experience, Weights, ActorStats, LearnerStatus, EvalReport)}
 _LIMITS = {"weights": MAX_WEIGHTS_BYTES}
 
 
-def encode(msg: Experience | Weights | ActorStats | LearnerStatus) -> bytes:
+def encode(msg: Message) -> bytes:
     body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": msg.kind}
     for f in fields(msg):
         value = getattr(msg, f.name)
@@ -296,7 +329,7 @@ def decode(payload: bytes | bytearray | memoryview, kind: str) -> Any:
     if len(raw) > limit:
         raise ProtocolError(f"{kind}: {len(raw)} bytes, more than the {limit} allowed")
     try:
-        body = msgpack.unpackb(raw, raw=False, strict_map_key=True, max_bin_len=limit, max_str_len=4096,
+        body = msgpack.unpackb(raw, raw=False, strict_map_key=True, max_bin_len=limit, max_str_len=2 ** 16,
                                max_array_len=64, max_map_len=64, max_ext_len=0)
     except Exception as e:  # msgpack raises several types for broken input
         raise ProtocolError(f"{kind}: not msgpack ({type(e).__name__}: {e})") from None
@@ -315,6 +348,8 @@ def decode(payload: bytes | bytearray | memoryview, kind: str) -> Any:
             values[f.name] = unpack_array(value, f.name, dtype, shape)
         elif f.type in ("int", int):
             values[f.name] = _typed(value, f.name, int, 0)
+        elif f.type in ("float", float) and f.name == "mean_collision_steps":
+            values[f.name] = _typed(value, f.name, float, -1.0)
         elif f.type in ("float", float):
             values[f.name] = _typed(value, f.name, float)
         elif f.type in ("bytes", bytes):

@@ -1,10 +1,9 @@
 """Algorithm 1 in one process: `navctl train --serial`.
 
-Per env step: the agent acts (random in the seed phase), the transition goes
-to the active sub-policy's ring, that sub-policy is updated once. Every N
-steps (and at the episode end) the finished segment goes to the master ring
-with its summed reward (Eq. 8); at each episode end the master is updated 30
-times. Evaluation (deterministic policy, greedy master) every `eval_every`
+Per env step (navctl.common.rollout): the agent acts (random in the seed
+phase), the transition goes to the active sub-policy's ring, that sub-policy
+is updated once; finished N-step segments go to the master ring (Eq. 8). At
+each episode end the master is updated 30 times. Evaluation (deterministic policy, greedy master) every `eval_every`
 steps on its own env instance; checkpoints at the first episode end after
 every `checkpoint_every` steps and at the end, so a resumed run starts a fresh
 episode with exactly the saved counters.
@@ -16,13 +15,14 @@ import json
 from pathlib import Path
 from typing import Callable
 
-from navctl.common.agent import AgentPolicy, to_u8
+from navctl.common.agent import AgentPolicy
 from navctl.common.baselines import EvalResult, run_episodes
 from navctl.common.config import TrainConfig
 from navctl.common.env import UAVNavEnv
 from navctl.common import checkpoint
 from navctl.learner.core import HTARADrQ
 from navctl.learner.metrics import Metrics
+from navctl.common.rollout import run_episode
 
 EVAL_SEED = 10_000_000  # evaluation episodes never share seeds with training episodes
 
@@ -57,41 +57,25 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
     next_ckpt = (c.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     metrics.step_last = c.env_steps
 
+    def mode() -> tuple[str, float]:
+        return ("random" if c.env_steps < cfg.seed_steps else "explore"), algo.epsilon()
+
+    def after_step(d) -> None:
+        nonlocal next_eval
+        random_phase = c.env_steps < cfg.seed_steps
+        c.env_steps += 1
+        if not random_phase and c.env_steps % cfg.update_every == 0:
+            metrics.add_update(algo.update_sub(d.sub_policy))
+        if c.env_steps >= next_eval:
+            next_eval += cfg.eval_every
+            metrics.eval(c.env_steps, evaluate(algo, eval_env, cfg.eval_episodes))
+
     while c.env_steps < cfg.total_steps and not stop():
-        obs, _ = env.reset(seed=seed * 1_000_003 + c.episodes)
-        agent.reset(obs)
-        idx = algo.replay.add_obs(to_u8(obs["depth"]), obs["state"], None)
-        seg_start, seg_choice, seg_reward, seg_steps = idx, 0, 0.0, 0
-        ep_return, done = 0.0, False
-        while not done:
-            random_phase = c.env_steps < cfg.seed_steps
-            d = agent.act("random" if random_phase else "explore", algo.epsilon())
-            if d.new_segment:  # the master chose: the previous segment is a master transition
-                if seg_steps:
-                    algo.replay.add_master(seg_start, seg_choice, seg_reward, idx, False, False, seg_steps)
-                seg_start, seg_choice, seg_reward, seg_steps = idx, d.sub_policy, 0.0, 0
-            obs, reward, terminated, truncated, info = env.step(d.action)
-            agent.observe(obs)
-            nxt = algo.replay.add_obs(to_u8(obs["depth"]), obs["state"], idx)
-            algo.replay.add_sub(d.sub_policy, idx, d.action, reward, nxt, terminated, truncated)
-            idx = nxt
-            c.env_steps += 1
-            seg_reward += reward
-            seg_steps += 1
-            ep_return += reward
-            done = terminated or truncated
-            if not random_phase and c.env_steps % cfg.update_every == 0:
-                metrics.add_update(algo.update_sub(d.sub_policy))
-            if c.env_steps >= next_eval:
-                next_eval += cfg.eval_every
-                result = evaluate(algo, eval_env, cfg.eval_episodes)
-                metrics.eval(c.env_steps, result)
-        if cfg.algo.hierarchical:
-            algo.replay.add_master(seg_start, seg_choice, seg_reward, idx, terminated, truncated, seg_steps)
-            if c.env_steps >= cfg.seed_steps:
-                metrics.add_update(algo.update_master(cfg.master_updates))
+        ep = run_episode(env, agent, algo.replay, seed * 1_000_003 + c.episodes, mode, after_step)
+        if cfg.algo.hierarchical and c.env_steps >= cfg.seed_steps:
+            metrics.add_update(algo.update_master(cfg.master_updates))
         c.episodes += 1
-        metrics.episode(c, ep_return, info, algo.epsilon())
+        metrics.episode(c, ep.ret, ep.info, algo.epsilon())
         if c.env_steps >= next_ckpt or c.env_steps >= cfg.total_steps:
             next_ckpt = (c.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
             algo.save(out, {"agent_rng": agent.rng.bit_generator.state, "next_eval": next_eval})

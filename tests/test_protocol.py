@@ -31,7 +31,7 @@ def experience(n=6, m=5, k=1, h=36, w=64, seed=0) -> P.Experience:
 def weights() -> P.Weights:
     cfg = preset("cpu", "drq")
     sd = {k: v.contiguous() for k, v in SubPolicy(cfg.net, cfg.algo).state_dict().items()}
-    return P.Weights(version=4, algo="drq", tensors=save(sd))
+    return P.Weights(version=4, algo="drq", config=cfg.to_json(), tensors=save(sd))
 
 
 def stats() -> P.ActorStats:
@@ -43,7 +43,13 @@ def stats() -> P.ActorStats:
 def status() -> P.LearnerStatus:
     return P.LearnerStatus(run="r", algo="htaradrq", version=9, updates=100, env_steps=120, replay_fill=0.1,
                            updates_per_s=9.5, ingest_per_s=20.0, lost_batches=0, stale_dropped=0, rejected=2,
-                           policy_lag=1.5)
+                           policy_lag=1.5, epsilon=0.3, insert_credit=500)
+
+
+def report() -> P.EvalReport:
+    return P.EvalReport(actor="eval-0", step=5000, version=4000, episodes=40, success_rate=0.5,
+                        collision_rate=0.25, timeout_rate=0.25, mean_collision_steps=-1.0, mean_return=3.0,
+                        mean_steps=30.5)
 
 
 def test_round_trips():
@@ -56,6 +62,7 @@ def test_round_trips():
     assert P.decode(P.encode(w), "weights").tensors == w.tensors
     assert P.decode(P.encode(stats()), "stats") == stats()
     assert P.decode(P.encode(status()), "learner_status") == status()
+    assert P.decode(P.encode(report()), "eval") == report()
 
 
 def test_keys_are_built_here_and_ids_checked():
@@ -67,7 +74,7 @@ def test_keys_are_built_here_and_ids_checked():
     for bad in ("", "a/b", "*", "a b", "x" * 65, "$"):
         with pytest.raises(P.ProtocolError, match="must be 1-64"):
             P.Keys(bad)
-    assert set(P.QOS) == {"experience", "weights", "stats", "learner_status"}
+    assert set(P.QOS) == set(P.MESSAGES)
     qos = P.zenoh_qos("experience")
     import zenoh
 
@@ -89,7 +96,7 @@ def bad_payloads() -> list[tuple[str, bytes, str, str]]:
              ("not a map", _pack([1, 2, 3]), "experience", "not a map"),
              ("huge", b"\x00" * (P.MAX_MESSAGE_BYTES + 1), "experience", "more than"),
              ("wrong kind", P.encode(stats()), "experience", "expected a experience"),
-             ("bad weights blob", P.encode(P.Weights(1, "drq", b"\x10" + b"\x00" * 20)), "weights",
+             ("bad weights blob", P.encode(P.Weights(1, "drq", "{}", b"\x10" + b"\x00" * 20)), "weights",
               "safetensors")]
 
     def variant(label: str, match: str, **changes):
