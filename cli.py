@@ -161,24 +161,16 @@ def _parse_sets(sets: list[str]) -> dict:
     return out
 
 
-@app.command()
-def train(algo: str = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, htaradrq or switches a+b"),
-          env: str = EnvOpt, preset: str = typer.Option("cpu", help="cpu or paper"),
-          steps: Optional[int] = typer.Option(None, help="env steps (default: the preset's)"),
-          seed: int = typer.Option(0), out: Path = typer.Option(..., "--out", "-o"),
-          resume: bool = typer.Option(False, help="continue the run in --out from its last checkpoint"),
-          serial: bool = typer.Option(True, help="Algorithm 1 in this one process (the only mode until "
-                                                 "distributed training lands)"),
-          sets: list[str] = typer.Option([], "--set", help="override a config field: key=value")) -> None:
-    """Train one algorithm on one scene (Algorithm 1)."""
-    import signal
+def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resume: bool, out: Path,
+            envs: list[str]):
+    """The run's TrainConfig: a preset with --set overrides, or on --resume the
+    checkpoint's own config with them (networks cannot change then)."""
+    from dataclasses import replace
 
     from navctl.common import checkpoint
     from navctl.common.config import preset as make_preset
-    from navctl.learner.serial import train_serial
+    from navctl.common.scenes import scene_spec
 
-    if not serial:
-        _fail("only the serial loop exists so far: distributed training is the next issue")
     overrides = _parse_sets(sets)
     if steps is not None:
         overrides["total_steps"] = steps
@@ -186,30 +178,258 @@ def train(algo: str = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, ht
         if resume:
             if "net" in overrides:
                 _fail("--resume keeps the run's networks: net.* cannot change")
-            from dataclasses import replace
-
             cfg = replace(checkpoint.config_of(out), **overrides)
         else:
             cfg = make_preset(preset, algo, **overrides)
-        from navctl.common.scenes import scene_spec
-
-        scene_spec(env)  # a bad scene name fails here, before any work
-    except (ValueError, TypeError) as e:
+        for e in envs:
+            scene_spec(e)  # a bad scene name fails here, before any work
+    except (ValueError, TypeError, checkpoint.CheckpointError) as e:
         _fail(str(e))
-    stopping = {"flag": False}
+    return cfg
 
-    def handler(signum, frame):  # finish the episode in flight, checkpoint, exit
-        stopping["flag"] = True
 
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+def _stop_on_signals():
+    """SIGINT/SIGTERM set the returned event: long commands finish what is in
+    flight, checkpoint and exit."""
+    import signal
+    import threading
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    return stop
+
+
+def _envs(env: str) -> list[str]:
+    envs = [e.strip() for e in env.split(",") if e.strip()]
+    if not envs:
+        _fail("--env names no scene")
+    return envs
+
+
+def _run_name(out: Path) -> str:
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_-]", "-", out.resolve().name)[:64] or "run"
+
+
+RunOpt = typer.Option(..., "--run", help="the run's name on the bus (letters, digits, _ and -)")
+ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint(s) to connect to, e.g. tcp/HOST:7447")
+ZenohConfigOpt = typer.Option(None, "--zenoh-config", help="a Zenoh config file (auth, TLS, access control)")
+AlgoOpt = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, htaradrq or switches a+b")
+SetOpt = typer.Option([], "--set", help="override a config field: key=value or net.key=value")
+
+
+@app.command()
+def train(algo: str = AlgoOpt,
+          env: str = typer.Option("A", "--env", "-e", help="scene(s): A, B, C, open; A,B,C spreads actors"),
+          preset: str = typer.Option("cpu", help="cpu or paper"),
+          steps: Optional[int] = typer.Option(None, help="env steps (default: the preset's)"),
+          seed: int = typer.Option(0), out: Path = typer.Option(..., "--out", "-o"),
+          resume: bool = typer.Option(False, help="continue the run in --out from its last checkpoint"),
+          actors: int = typer.Option(2, "--actors", min=1, help="actor processes on this machine"),
+          serial: bool = typer.Option(False, "--serial", help="Algorithm 1 in this one process, no bus"),
+          free_running: bool = typer.Option(False, help="update as fast as possible (no insert ratio)"),
+          sets: list[str] = SetOpt) -> None:
+    """Train one algorithm: a learner and N local actor processes over a
+    loopback Zenoh bus (no router), or with --serial the one-process loop."""
+    from navctl.common import checkpoint
+
+    envs = _envs(env)
+    cfg = _config(algo, preset, steps, sets, resume, out, envs)
+    stop = _stop_on_signals()
     typer.echo(f"train {cfg.algo.name} on {env} ({preset} preset, {cfg.height}x{cfg.width}, batch "
-               f"{cfg.batch_size}) for {cfg.total_steps} steps -> {out}")
+               f"{cfg.batch_size}) for {cfg.total_steps} steps -> {out}"
+               + ("" if serial else f" with {actors} actor process(es)"))
     try:
-        train_serial(cfg, env, out, seed=seed, resume=resume, log=typer.echo,
-                     stop=lambda: stopping["flag"])
+        if serial:
+            if len(envs) > 1:
+                _fail("--serial flies one scene; several need actors")
+            from navctl.learner.serial import train_serial
+
+            train_serial(cfg, envs[0], out, seed=seed, resume=resume, log=typer.echo, stop=stop.is_set)
+        else:
+            _train_distributed(cfg, envs, out, seed, resume, actors, free_running, stop)
     except checkpoint.CheckpointError as e:
         _fail(str(e))
+
+
+def _train_distributed(cfg, envs: list[str], out: Path, seed: int, resume: bool, n: int, free_running: bool,
+                       stop) -> None:
+    """One machine: the learner listens on a free loopback port, a supervisor
+    thread keeps N actors (and one evaluation actor per scene) connected to it."""
+    import threading
+
+    from navctl.actors.supervisor import Supervisor, actor_specs
+    from navctl.common.bus import free_tcp_endpoint
+    from navctl.learner.service import Learner, LearnerOptions
+
+    import os
+
+    import torch
+
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) - n))  # the actors need cores too
+    endpoint = free_tcp_endpoint()
+    run = _run_name(out)
+    learner = Learner(cfg, LearnerOptions(run=run, out=out, listen=[endpoint], resume=resume,
+                                          free_running=free_running, expect_evaluator=True),
+                      ",".join(envs), seed, typer.echo)
+    sup = Supervisor(actor_specs(run, envs, n, seed, [endpoint], None, evaluators=True), typer.echo)
+    sup_stop = threading.Event()
+    thread = threading.Thread(target=sup.run, args=(sup_stop,), name="supervisor", daemon=True)
+    thread.start()
+    try:
+        learner.run(stop=stop.is_set)
+    finally:
+        sup_stop.set()
+        thread.join(timeout=60)
+
+
+learner_app = typer.Typer(no_args_is_help=True, help="The central learner of distributed training.")
+app.add_typer(learner_app, name="learner")
+
+
+@learner_app.command("up")
+def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Option("cpu", help="cpu or paper"),
+               env: str = typer.Option("A", "--env", help="scene(s) the actors fly (recorded in run.json)"),
+               out: Path = typer.Option(..., "--out", "-o"),
+               listen: list[str] = typer.Option([], "--listen", help="endpoint(s) (default tcp/127.0.0.1:7447 "
+                                                "without --connect/--zenoh-config); tcp/0.0.0.0:7447 for other hosts"),
+               connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt,
+               resume: bool = typer.Option(False, help="continue the run in --out from its last checkpoint"),
+               steps: Optional[int] = typer.Option(None, help="env steps (default: the preset's)"),
+               seed: int = typer.Option(0), free_running: bool = typer.Option(False, help="ignore the insert ratio"),
+               publish_every: int = typer.Option(20, min=1, help="sub updates between weight publications"),
+               max_policy_lag: int = typer.Option(5000, min=0, help="drop batches acted this many versions ago"),
+               checkpoint_every: float = typer.Option(300.0, min=1.0, help="seconds between checkpoints"),
+               device: str = typer.Option("cpu", help="torch device of the updates (cuda on a GPU host)"),
+               sets: list[str] = SetOpt) -> None:
+    """Serve a run: take experience from any number of actors, update, publish
+    weights, checkpoint; until its env-step budget or SIGINT/SIGTERM."""
+    import zenoh
+
+    from navctl.common import checkpoint
+    from navctl.common import protocol as P
+    from navctl.learner.service import Learner, LearnerOptions
+
+    try:
+        P.check_name("run", run)
+    except P.ProtocolError as e:
+        _fail(str(e))
+    cfg = _config(algo, preset, steps, sets, resume, out, _envs(env))
+    stop = _stop_on_signals()
+    if not (listen or connect or zenoh_config):
+        listen = ["tcp/127.0.0.1:7447"]
+    opts = LearnerOptions(run=run, out=out, listen=listen, connect=connect, zenoh_config=zenoh_config,
+                          resume=resume, free_running=free_running, publish_every=publish_every,
+                          max_policy_lag=max_policy_lag, checkpoint_every_s=checkpoint_every, device=device)
+    try:
+        Learner(cfg, opts, env, seed, typer.echo).run(stop=stop.is_set)
+    except checkpoint.CheckpointError as e:
+        _fail(str(e))
+    except zenoh.ZError as e:
+        _fail(f"cannot open the bus: {e}")
+
+
+@app.command("actors")
+def actors_cmd(n: int = typer.Option(2, "--n", min=1, help="training actor processes"), run: str = RunOpt,
+               env: str = typer.Option("A", "--env", help="scene(s); A,B,C spreads the actors over them"),
+               connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--connect",
+                                                 help="the learner's (or a router's) endpoint"),
+               zenoh_config: Optional[Path] = ZenohConfigOpt, seed: int = typer.Option(0),
+               prefix: Optional[str] = typer.Option(None, help="actor id prefix (default: this host's name)"),
+               evaluators: bool = typer.Option(True, help="also run one evaluation actor per scene "
+                                                          "(keep it on one host only)")) -> None:
+    """Supervise N actor processes: spawned, restarted with backoff when they
+    die, all stopped cleanly on SIGINT/SIGTERM."""
+    import re
+    import socket
+
+    from navctl.actors.supervisor import Supervisor, actor_specs
+    from navctl.common import protocol as P
+
+    envs = _envs(env)
+    _config("htaradrq", "cpu", None, [], False, Path("."), envs)  # checks the scene names
+    prefix = prefix or re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:48] or "actor"
+    try:
+        P.check_name("run", run)
+        P.check_name("actor", f"{prefix}-{n}")
+    except P.ProtocolError as e:
+        _fail(str(e))
+    stop = _stop_on_signals()
+    specs = actor_specs(run, envs, n, seed, connect, str(zenoh_config) if zenoh_config else None,
+                        evaluators, prefix)
+    typer.echo(f"supervising {len(specs)} actor(s) of run {run!r} on {', '.join(envs)} -> {', '.join(connect)}")
+    Supervisor(specs, typer.echo).run(stop)
+
+
+@app.command()
+def status(run: str = RunOpt,
+           connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--connect", help="a learner or router"),
+           zenoh_config: Optional[Path] = ZenohConfigOpt,
+           wait: float = typer.Option(3.0, min=0.5, help="seconds to listen for status and stats"),
+           as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
+    """The learner (version, updates, replay fill, rates, lost batches, policy
+    lag) and every live actor (host, pid, env, steps/s, applied version, restarts)."""
+    import time
+    from dataclasses import asdict
+
+    import zenoh
+
+    from navctl.common import protocol as P
+    from navctl.common.bus import open_session
+
+    try:
+        keys = P.Keys(run)
+        session = open_session("peer", connect=connect, config_file=zenoh_config)
+    except P.ProtocolError as e:
+        _fail(str(e))
+    except zenoh.ZError as e:
+        _fail(f"cannot open the bus: {e}")
+    learner: dict = {}
+    stats: dict[str, P.ActorStats] = {}
+
+    def keep(kind: str, into: dict):
+        def callback(sample) -> None:
+            try:
+                msg = P.decode(sample.payload.to_bytes(), kind)
+            except P.ProtocolError:
+                return
+            into[getattr(msg, "actor", "learner")] = msg
+        return callback
+
+    subs = [session.declare_subscriber(keys.learner_status, keep("learner_status", learner)),
+            session.declare_subscriber(keys.stats_all, keep("stats", stats))]
+    time.sleep(wait)
+    alive = {P.actor_of(r.ok.key_expr) for r in session.liveliness().get(keys.alive_actors, timeout=2.0)
+             if r.ok is not None}
+    learner_alive = any(r.ok is not None for r in session.liveliness().get(keys.alive_learner, timeout=2.0))
+    for s in subs:
+        s.undeclare()
+    session.close()
+    doc = {"learner": asdict(learner["learner"]) if learner and learner_alive else None,
+           "actors": [{"id": a, **{k: v for k, v in asdict(stats[a]).items() if k != "actor"}}
+                      if a in stats else {"id": a} for a in sorted(alive)]}
+    if as_json:
+        typer.echo(json.dumps(doc))
+        return
+    ln = doc["learner"]
+    if ln is None:
+        typer.echo(f"run {run}: no learner seen")
+    else:
+        typer.echo(f"run {run}: learner {ln['algo']} v{ln['version']}  {ln['updates']} updates  "
+                   f"{ln['env_steps']} env steps  replay {ln['replay_fill']:.0%}  {ln['updates_per_s']:.1f} upd/s  "
+                   f"{ln['ingest_per_s']:.1f} steps/s in  lost {ln['lost_batches']}  stale {ln['stale_dropped']}  "
+                   f"rejected {ln['rejected']}  policy lag {ln['policy_lag']:.0f}")
+    typer.echo(f"{'actor':<24}{'host':<16}{'pid':>8} {'env':<6}{'steps/s':>8}{'version':>9}{'restarts':>9}"
+               f"{'episodes':>9}{'success':>8}")
+    for a in doc["actors"]:
+        if "pid" not in a:
+            typer.echo(f"{a['id']:<24}(alive, no stats yet)")
+            continue
+        rate = a["successes"] / a["episodes"] if a["episodes"] else 0.0
+        typer.echo(f"{a['id']:<24}{a['host'][:15]:<16}{a['pid']:>8} {a['env']:<6}{a['steps_per_s']:>8.1f}"
+                   f"{a['applied_version']:>9}{a['restarts']:>9}{a['episodes']:>9}{rate:>8.0%}")
 
 
 @app.command("eval")

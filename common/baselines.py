@@ -148,6 +148,9 @@ class EvalResult:
         return asdict(self)
 
 
+EVAL_SEED = 10_000_000  # evaluation episodes never share seeds with training episodes
+
+
 def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -> EvalResult:
     """Run `episodes` episodes; episode k is reset with seed `seed + k`, so two
     policies evaluated with the same seed meet the same starts and goals."""

@@ -95,6 +95,71 @@ def actor_of(key: str) -> str:
     return check_name("actor", str(key).rsplit("/", 1)[-1])
 
 
+VEHICLE_ROOT = "navctl-vehicle"  # field deployment (pilot, bridge): its own root, never a run's
+
+
+def vehicle_keys() -> str:
+    """Every vehicle key (observations, commands, control, telemetry)."""
+    return f"{VEHICLE_ROOT}/**"
+
+
+# ---------------------------------------------------------------------------
+# access control
+
+
+def access_control(run: str = "*", learners: tuple[str, ...] = ("learner",), actors: tuple[str, ...] = ("actor",),
+                   vehicles: tuple[str, ...] = ("pilot", "vehicle", "ground"),
+                   subject: str = "usernames") -> dict[str, Any]:
+    """Zenoh `access_control` rules for a router (default deny), by username
+    (or by `subject="cert_common_names"` under mTLS):
+    actors may only publish experience, stats and eval reports (and read
+    weights and the learner's status); the learner alone publishes weights
+    and status; vehicle keys are open to the vehicle-side users only, closed
+    to learner and actors. `run="*"` covers every run."""
+    k = Keys(run) if run != "*" else None
+    base = k.base if k else f"{ROOT}/*"
+    experience, stats = f"{base}/experience/*", f"{base}/stats/*"
+    weights, status, evals = f"{base}/weights", f"{base}/learner/status", f"{base}/eval"
+    alive_learner, alive_actor = f"{base}/alive/learner", f"{base}/alive/actor/*"
+
+    def rule(rid: str, messages: list[str], flows: list[str], keys: list[str]) -> dict[str, Any]:
+        return {"id": rid, "messages": messages, "flows": flows, "permission": "allow", "key_exprs": keys}
+
+    rules = [
+        # what actors send in, and what they may receive
+        rule("actor-publish", ["put"], ["ingress"], [experience, stats, evals]),
+        rule("actor-tokens", ["liveliness_token"], ["ingress"], [alive_actor]),
+        rule("actor-listen", ["declare_subscriber", "query"], ["ingress"], [weights, status]),
+        rule("actor-receive", ["put", "reply"], ["egress"], [weights, status]),
+        rule("actor-watch", ["declare_liveliness_subscriber"], ["ingress"], [alive_learner]),
+        rule("actor-see-learner", ["liveliness_token"], ["egress"], [alive_learner]),
+        # what the learner sends in, and what it may receive
+        rule("learner-publish", ["put", "reply"], ["ingress"], [weights, status]),
+        rule("learner-serve", ["declare_queryable"], ["ingress"], [weights]),
+        rule("learner-asked", ["query"], ["egress"], [weights]),
+        rule("learner-tokens", ["liveliness_token"], ["ingress"], [alive_learner]),
+        # (the learner's credentials also serve `navctl status`)
+        rule("learner-listen", ["declare_subscriber"], ["ingress"], [experience, stats, evals, status]),
+        rule("learner-receive", ["put"], ["egress"], [experience, stats, evals, status]),
+        rule("learner-watch", ["declare_liveliness_subscriber", "liveliness_query"], ["ingress"],
+             [alive_actor, alive_learner]),
+        rule("learner-see", ["liveliness_token", "reply"], ["egress"], [alive_actor, alive_learner]),
+        # the vehicle side (pilot, bridge, ground station) on its own keys only
+        rule("vehicle-all", ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                             "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+             ["ingress", "egress"], [vehicle_keys()]),
+    ]
+    subjects = [{"id": "actors", subject: list(actors)}, {"id": "learners", subject: list(learners)},
+                {"id": "vehicle-side", subject: list(vehicles)}]
+    policies = [
+        {"rules": [r["id"] for r in rules if r["id"].startswith("actor-")], "subjects": ["actors"]},
+        {"rules": [r["id"] for r in rules if r["id"].startswith("learner-")], "subjects": ["learners"]},
+        {"rules": ["vehicle-all"], "subjects": ["vehicle-side"]},
+    ]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
 # ---------------------------------------------------------------------------
 # QoS
 
@@ -232,6 +297,7 @@ class Weights:
 @dataclass
 class ActorStats:
     actor: str
+    role: str          # "train" or "eval"
     incarnation: str
     host: str
     pid: int
@@ -275,6 +341,7 @@ class EvalReport:
     mean_collision_steps is -1 when no episode crashed."""
 
     actor: str
+    env: str
     step: int
     version: int
     episodes: int

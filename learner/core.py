@@ -1,9 +1,12 @@
 """The whole learning state of a run: M sub-learners, the master learner, the
 replay and the counters, with checkpoint save/load. The serial loop and the
-distributed learner both drive this object."""
+distributed learner both drive this object; in the distributed learner one
+thread inserts while another updates, so replay access goes through `lock`
+(held for inserting and sampling, not for the gradient step)."""
 
 from __future__ import annotations
 
+import threading
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,6 +41,7 @@ class HTARADrQ:
         self.rng = np.random.default_rng(seed)
         self.gen = torch.Generator(device="cpu").manual_seed(seed)
         self.counters = Counters(sub_updates=[0] * cfg.effective_m)
+        self.lock = threading.Lock()
 
     def make_agent(self, seed: int) -> Agent:
         """An agent acting with this learner's own networks (serial training)."""
@@ -53,9 +57,10 @@ class HTARADrQ:
     def update_sub(self, k: int) -> dict[str, float] | None:
         """One update of sub-policy k from its own ring (None until it holds a batch)."""
         ring = self.replay.sub[k]
-        if not self.replay.ready(ring, self.cfg.batch_size):
-            return None
-        batch = self.replay.sample(ring, self.cfg.batch_size, self.rng, self.device)
+        with self.lock:
+            if not self.replay.ready(ring, self.cfg.batch_size):
+                return None
+            batch = self.replay.sample(ring, self.cfg.batch_size, self.rng, self.device)
         out = self.subs[k].update(batch, self.gen)
         self.counters.sub_updates[k] += 1
         self.counters.version += 1
@@ -66,7 +71,8 @@ class HTARADrQ:
             return None
         out: dict[str, float] = {}
         for _ in range(times):
-            batch = self.replay.sample(self.replay.master, self.cfg.batch_size, self.rng, self.device)
+            with self.lock:
+                batch = self.replay.sample(self.replay.master, self.cfg.batch_size, self.rng, self.device)
             out = self.master.update(batch, self.gen)
             self.counters.master_updates += 1
         return out

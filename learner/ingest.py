@@ -5,7 +5,8 @@ process is a new incarnation) and its batches by `seq`. The ingest keeps, per
 actor, a bounded map from those ids to replay indices, so windows and
 transitions that reach back into earlier batches resolve, and it accounts
 for everything it does not insert:
-- lost: batches skipped in an incarnation's sequence (they never arrived);
+- lost: batches skipped in an incarnation's sequence after its first batch
+  reached this learner (they never arrived);
 - duplicate: a batch with a sequence number already seen;
 - stale: a batch acted with weights more than `max_policy_lag` versions old;
 - orphaned: a transition whose observations are unknown (their batch was lost
@@ -43,6 +44,7 @@ class IngestCounts:
     stale: int = 0
     orphaned: int = 0
     broken_windows: int = 0
+    episode_ends: int = 0   # inserted sub transitions that ended an episode
 
 
 class Ingest:
@@ -52,6 +54,7 @@ class Ingest:
         self.max_policy_lag = max_policy_lag
         self.actors: dict[str, ActorTrack] = {}
         self.counts = IngestCounts()
+        self.per_sub = [0] * n_sub_policies  # sub transitions inserted into each ring
 
     def insert(self, msg: Experience, learner_version: int) -> int:
         """Insert one batch; returns the sub transitions it added."""
@@ -61,7 +64,9 @@ class Ingest:
                              f"the learner stores {h}x{w}")
         track = self.actors.get(msg.actor)
         if track is None or track.incarnation != msg.incarnation:
-            track = self.actors[msg.actor] = ActorTrack(msg.incarnation)  # a new process: new ids
+            # first sight of this process: its sequence starts here (a learner that
+            # restarts meets actors mid-stream, and cannot know what came before)
+            track = self.actors[msg.actor] = ActorTrack(msg.incarnation, next_seq=msg.seq)
         c = self.counts
         if msg.seq < track.next_seq:
             c.duplicate += 1
@@ -83,6 +88,8 @@ class Ingest:
                                          msg.truncated.tolist()):
             if o in track.ids and n in track.ids and k < self.m:
                 self.replay.add_sub(k, track.ids[o], a, r, track.ids[n], te, tr)
+                self.per_sub[k] += 1
+                c.episode_ends += te or tr
                 added += 1
             else:
                 c.orphaned += 1

@@ -29,7 +29,7 @@ class Metrics:
         self.updates_last = 0
         self.step_last = 0
 
-    def _write(self, kind: str, step: int, values: dict[str, Any]) -> None:
+    def write(self, kind: str, step: int, values: dict[str, Any]) -> None:
         self.file.write(json.dumps({"kind": kind, "step": step, "time": round(time.time(), 3), **values}) + "\n")
         self.file.flush()
         for k, v in values.items():
@@ -45,7 +45,7 @@ class Metrics:
         step = counters.env_steps
         self.recent.append(info["outcome"])
         self.returns.append(ret)
-        self._write("episode", step, {"episode": counters.episodes, "return": ret, "outcome": info["outcome"],
+        self.write("episode", step, {"episode": counters.episodes, "return": ret, "outcome": info["outcome"],
                                       "length": info["step"]})
         now = time.perf_counter()
         if now - self.t_last < self.every_s and step < self.total:
@@ -58,7 +58,7 @@ class Metrics:
         success = self.recent.count("arrival") / n
         crash = self.recent.count("crash") / n
         eta = (self.total - step) / max(steps_per_s, 1e-9)
-        self._write("train", step, {"updates_per_s": ups, "env_steps_per_s": steps_per_s, "epsilon": epsilon,
+        self.write("train", step, {"updates_per_s": ups, "env_steps_per_s": steps_per_s, "epsilon": epsilon,
                                     "success_recent": success, "return_recent": sum(self.returns) / n,
                                     **self.losses})
         self.log(f"step {step:>7}/{self.total}  ep {counters.episodes:>5}  success {success:4.0%}  "
@@ -67,7 +67,7 @@ class Metrics:
 
     def eval(self, step: int, result: EvalResult) -> None:
         values = {k: v for k, v in result.to_dict().items() if k != "outcomes"}
-        self._write("eval", step, values)
+        self.write("eval", step, values)
         self.log(f"eval @ {step}: success {result.success_rate:.0%}  collision {result.collision_rate:.0%}  "
                  f"timeout {result.timeout_rate:.0%}  mean return {result.mean_return:+.2f} "
                  f"({result.episodes} episodes)")

@@ -16,16 +16,13 @@ from pathlib import Path
 from typing import Callable
 
 from navctl.common.agent import AgentPolicy
-from navctl.common.baselines import EvalResult, run_episodes
+from navctl.common.baselines import EVAL_SEED, EvalResult, run_episodes
 from navctl.common.config import TrainConfig
 from navctl.common.env import UAVNavEnv
 from navctl.common import checkpoint
 from navctl.learner.core import HTARADrQ
 from navctl.learner.metrics import Metrics
 from navctl.common.rollout import run_episode
-
-EVAL_SEED = 10_000_000  # evaluation episodes never share seeds with training episodes
-
 
 def evaluate(algo: HTARADrQ, env: UAVNavEnv, episodes: int, seed: int = EVAL_SEED) -> EvalResult:
     return run_episodes(env, AgentPolicy(algo.make_agent(seed)), episodes, seed)

@@ -35,7 +35,7 @@ def weights() -> P.Weights:
 
 
 def stats() -> P.ActorStats:
-    return P.ActorStats(actor="actor-1", incarnation="x9", host="h", pid=42, env="A", episodes=3, env_steps=90,
+    return P.ActorStats(actor="actor-1", role="train", incarnation="x9", host="h", pid=42, env="A", episodes=3, env_steps=90,
                         successes=1, collisions=2, timeouts=0, mean_return=1.5, steps_per_s=800.0,
                         applied_version=4, restarts=0)
 
@@ -47,7 +47,7 @@ def status() -> P.LearnerStatus:
 
 
 def report() -> P.EvalReport:
-    return P.EvalReport(actor="eval-0", step=5000, version=4000, episodes=40, success_rate=0.5,
+    return P.EvalReport(actor="eval-0", env="A", step=5000, version=4000, episodes=40, success_rate=0.5,
                         collision_rate=0.25, timeout_rate=0.25, mean_collision_steps=-1.0, mean_return=3.0,
                         mean_steps=30.5)
 

@@ -119,7 +119,8 @@ def test_train_and_eval_from_the_command_line(tmp_path):
     def navctl(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run([NAVCTL, *args], capture_output=True, text=True, timeout=600)
 
-    proc = navctl("train", "--algo", "htaradrq", "--env", "open", "--steps", "150", "--out", str(run), *sets)
+    proc = navctl("train", "--serial", "--algo", "htaradrq", "--env", "open", "--steps", "150", "--out", str(run),
+                  *sets)
     assert proc.returncode == 0, proc.stderr
     assert "eval @ 100" in proc.stdout and "replay:" in proc.stdout
     proc = navctl("eval", "--checkpoint", str(run), "--env", "open", "--episodes", "3", "--json",
@@ -167,7 +168,7 @@ def test_sigint_checkpoints_and_resume_continues(tmp_path):
     run = tmp_path / "int"
     sets = ["--set", "height=16", "--set", "width=24", "--set", "seed_steps=100000",
             "--set", "net.filters=8", "--set", "net.strides=[2,1,1,1]", "--set", "eval_every=100000"]
-    proc = subprocess.Popen([NAVCTL, "train", "--algo", "sac", "--env", "open", "--steps", "100000",
+    proc = subprocess.Popen([NAVCTL, "train", "--serial", "--algo", "sac", "--env", "open", "--steps", "100000",
                              "--out", str(run), *sets], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while not (run / "metrics.jsonl").exists() or (run / "metrics.jsonl").stat().st_size == 0:
@@ -179,7 +180,7 @@ def test_sigint_checkpoints_and_resume_continues(tmp_path):
     state = checkpoint.read_state(run)
     steps = state["state"]["counters"]["env_steps"]
     assert 0 < steps < 100000
-    proc = subprocess.run([NAVCTL, "train", "--resume", "--out", str(run), "--steps", str(steps + 50)],
+    proc = subprocess.run([NAVCTL, "train", "--serial", "--resume", "--out", str(run), "--steps", str(steps + 50)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert f"at step {steps}" in proc.stdout

@@ -1,0 +1,353 @@
+"""One actor process: a pybullet scene, the current master + sub-policies on
+CPU, experience out and weights in over Zenoh.
+
+Life of an actor (started by navctl.actors.supervisor with the spawn method,
+so its Zenoh session is its own):
+1. open a session, declare its liveliness token, and wait for weights: the
+   learner answers a query on the weights key at once and re-publishes every
+   W updates; the weights carry the run's config, so an actor needs nothing
+   but the run name to build matching networks;
+2. fly episodes with the shared episode loop (navctl.common.rollout): random
+   actions while the learner is in its seed phase, then the policy with the
+   learner's epsilon; newer weights are applied between steps;
+3. cut the stream into `Experience` batches and send them while the learner
+   is alive and has insert credit (its samples-per-insert limiter speaks
+   through `LearnerStatus.insert_credit`); otherwise keep them in a bounded
+   local queue and, when that is full, wait: nothing is thrown away while
+   the learner is briefly away, and a learner that is gone for good leaves
+   the actor waiting, not flying blind.
+
+An evaluation actor (`role="eval"`) sends no experience: at every
+`eval_every` env steps of the learner it flies `eval_episodes` deterministic
+episodes with the weights of that moment and publishes an `EvalReport`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from navctl.common import protocol as P
+from navctl.common.agent import Agent, AgentPolicy
+from navctl.common.baselines import EVAL_SEED, run_episodes
+from navctl.common.config import TrainConfig
+
+WAIT_S = 0.01
+
+
+@dataclass
+class ActorSpec:
+    """What the supervisor tells one actor process (picklable)."""
+
+    run: str
+    actor: str
+    env: str
+    seed: int
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    zenoh_config: str | None = None
+    role: str = "train"           # or "eval"
+    restarts: int = 0
+    batch: int = 32               # sub transitions per Experience message
+    buffer: int = 64              # batches kept while the learner is away or out of credit
+    stats_every_s: float = 2.0
+
+
+class Stopped(Exception):
+    """The actor was asked to stop (signal) in the middle of an episode."""
+
+
+class ConfigChanged(Exception):
+    """The learner now trains another configuration: exit, the supervisor restarts us."""
+
+
+class Link:
+    """The actor's view of the bus: newest weights, newest learner status,
+    whether the learner is alive. Callbacks only store the newest decoded
+    message; the flight loop reads them between steps."""
+
+    def __init__(self, session, keys: P.Keys, log):
+        import zenoh
+
+        self.session, self.keys, self.log = session, keys, log
+        self.lock = threading.Lock()
+        self.weights: P.Weights | None = None
+        self.status: P.LearnerStatus | None = None
+        self.status_serial = 0
+        self.learner_alive = False
+        self.learner_returned = False  # a (re)started learner: accept its weights whatever their version
+        self.rejected = 0
+        self._subs = [
+            session.declare_subscriber(keys.weights, self._on_weights),
+            session.declare_subscriber(keys.learner_status, self._on_status),
+            session.liveliness().declare_subscriber(keys.alive_learner, self._on_alive, history=True),
+        ]
+        self._zenoh = zenoh
+
+    def _decode(self, sample, kind: str):
+        try:
+            return P.decode(sample.payload.to_bytes(), kind)
+        except P.ProtocolError as e:
+            self.rejected += 1
+            if self.rejected in (1, 10, 100) or self.rejected % 1000 == 0:
+                self.log(f"rejected {self.rejected} message(s); latest: {e}")
+            return None
+
+    def _on_weights(self, sample) -> None:
+        msg = self._decode(sample, "weights")
+        if msg is not None:
+            with self.lock:
+                if self.weights is None or msg.version > self.weights.version or self.learner_returned:
+                    self.weights, self.learner_returned = msg, False
+
+    def _on_status(self, sample) -> None:
+        msg = self._decode(sample, "learner_status")
+        if msg is not None:
+            with self.lock:
+                self.status, self.status_serial = msg, self.status_serial + 1
+
+    def _on_alive(self, sample) -> None:
+        alive = sample.kind == self._zenoh.SampleKind.PUT
+        if alive and not self.learner_alive:
+            self.learner_returned = True  # it may have resumed from an older checkpoint
+        self.learner_alive = alive
+
+    def query_weights(self, timeout: float = 1.0) -> None:
+        """Ask the learner for its current weights (a late joiner's first copy)."""
+        for reply in self.session.get(self.keys.weights, timeout=timeout):
+            if reply.ok is not None:
+                self._on_weights(reply.ok)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+class Actor:
+    def __init__(self, spec: ActorSpec, session, stop: threading.Event, log=print):
+        from navctl.common.env import UAVNavEnv
+
+        self.spec, self.session, self.stop, self.log = spec, session, stop, log
+        self.keys = P.Keys(spec.run)
+        self.incarnation = uuid.uuid4().hex[:12]
+        self.link = Link(session, self.keys, log)
+        self.token = session.liveliness().declare_token(self.keys.alive_actor(spec.actor))
+        self.stats_pub = session.declare_publisher(self.keys.stats(spec.actor), **P.zenoh_qos("stats"))
+        self.exp_pub = session.declare_publisher(self.keys.experience(spec.actor), **P.zenoh_qos("experience"))
+        self.eval_pub = session.declare_publisher(self.keys.eval_reports, **P.zenoh_qos("eval"))
+        self.rng = np.random.default_rng(spec.seed)
+        self._env_cls = UAVNavEnv
+        self.cfg: TrainConfig | None = None
+        self.config_json = ""
+        self.agent: Agent | None = None
+        self.version = -1
+        self.queue: deque[P.Experience] = deque()
+        self.sent_since_status, self.seen_status = 0, 0
+        self.episodes = self.env_steps = self.successes = self.collisions = self.timeouts = 0
+        self.returns: deque[float] = deque(maxlen=20)
+        self.rate = (time.monotonic(), 0)
+        self.steps_per_s = 0.0
+        self.next_stats = 0.0
+
+    # -- weights ---------------------------------------------------------------
+
+    def wait_for_weights(self) -> bool:
+        """Block until the first weights arrive (or a stop); False on stop."""
+        announced = False
+        while not self.stop.is_set():
+            self.link.query_weights(timeout=1.0)
+            if self.link.weights is not None:
+                self.apply_weights()
+                return True
+            if not announced:
+                self.log(f"{self.spec.actor}: waiting for a learner of run {self.spec.run!r}")
+                announced = True
+            self.publish_stats(force=True)
+            self.stop.wait(0.5)
+        return False
+
+    def apply_weights(self) -> None:
+        w = self.link.weights
+        if w is None or w.version == self.version:
+            return
+        if self.agent is None:
+            self.cfg = TrainConfig.from_dict(json.loads(w.config))
+            self.config_json = w.config
+            self.agent = Agent.fresh(self.cfg, seed=self.spec.seed)
+        elif w.config != self.config_json:
+            raise ConfigChanged(f"the learner of {self.spec.run!r} now trains another configuration")
+        try:
+            self.agent.load_weights(w.tensors)
+        except ValueError as e:
+            self.log(f"{self.spec.actor}: ignoring weights v{w.version}: {e}")
+            self.version = w.version  # do not retry the same broken copy
+            return
+        self.version = w.version
+
+    # -- flight ----------------------------------------------------------------
+
+    def mode(self) -> tuple[str, float]:
+        status = self.link.status
+        if status is None or status.env_steps < self.cfg.seed_steps:
+            return "random", 1.0
+        return "explore", status.epsilon
+
+    def after_step(self, decision) -> None:
+        self.env_steps += 1
+        self.apply_weights()
+        if len(self.batcher) >= self.spec.batch:
+            self.queue.append(self.batcher.take())
+        self.pump()
+
+    def can_send(self) -> bool:
+        link = self.link
+        if not link.learner_alive or link.status is None:
+            return False
+        if link.status_serial != self.seen_status:  # fresh credit from the learner
+            self.seen_status, self.sent_since_status = link.status_serial, 0
+        return self.sent_since_status < link.status.insert_credit
+
+    def pump(self) -> None:
+        """Send what the learner will take; wait while the local queue is full."""
+        while True:
+            while self.queue and self.can_send():
+                msg = self.queue.popleft()
+                self.exp_pub.put(P.encode(msg))
+                self.sent_since_status += len(msg.sub_obs)
+            self.publish_stats()
+            if len(self.queue) < self.spec.buffer:
+                return
+            if self.stop.is_set():
+                raise Stopped
+            if self.link.learner_returned:
+                self.link.query_weights(timeout=0.5)
+            time.sleep(WAIT_S)
+            self.apply_weights()
+
+    def train_forever(self) -> None:
+        from navctl.actors.experience import ExperienceBatcher
+        from navctl.common.rollout import run_episode
+
+        env = self._env_cls(self.spec.env, height=self.cfg.height, width=self.cfg.width)
+        self.batcher = ExperienceBatcher(self.spec.actor, self.incarnation, lambda: self.version)
+
+        def step_hook(d) -> None:
+            if self.stop.is_set():
+                raise Stopped
+            self.after_step(d)
+
+        try:
+            while not self.stop.is_set():
+                ep = run_episode(env, self.agent, self.batcher, int(self.rng.integers(2 ** 31)), self.mode,
+                                 step_hook)
+                self.count_episode(ep.info["outcome"])
+                self.returns.append(ep.ret)
+        except Stopped:
+            pass
+        finally:
+            env.close()
+
+    def evaluate_forever(self) -> None:
+        env = self._env_cls(self.spec.env, height=self.cfg.height, width=self.cfg.width)
+        next_eval = self.cfg.eval_every  # one that starts late catches up once, then keeps the beat
+        try:
+            while not self.stop.is_set():
+                self.apply_weights()
+                status = self.link.status
+                self.publish_stats()
+                if status is None:
+                    self.stop.wait(0.1)
+                    continue
+                every = self.cfg.eval_every
+                if status.env_steps < next_eval:
+                    self.stop.wait(0.1)
+                    continue
+                step, version = status.env_steps, self.version
+                result = run_episodes(env, AgentPolicy(self.agent), self.cfg.eval_episodes, EVAL_SEED)
+                for o in result.outcomes:
+                    self.count_episode(o)
+                self.returns.append(result.mean_return)
+                crash = -1.0 if result.mean_collision_steps is None else result.mean_collision_steps
+                self.eval_pub.put(P.encode(P.EvalReport(
+                    actor=self.spec.actor, env=self.spec.env, step=step, version=version,
+                    episodes=result.episodes, success_rate=result.success_rate,
+                    collision_rate=result.collision_rate, timeout_rate=result.timeout_rate,
+                    mean_collision_steps=crash, mean_return=result.mean_return, mean_steps=result.mean_steps)))
+                next_eval = (step // every + 1) * every
+        finally:
+            env.close()
+
+    # -- stats -----------------------------------------------------------------
+
+    def count_episode(self, outcome: str) -> None:
+        self.episodes += 1
+        self.successes += outcome == "arrival"
+        self.collisions += outcome == "crash"
+        self.timeouts += outcome == "timeout"
+
+    def publish_stats(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now < self.next_stats:
+            return
+        self.next_stats = now + self.spec.stats_every_s
+        t0, s0 = self.rate
+        if now > t0:
+            self.steps_per_s = (self.env_steps - s0) / (now - t0)
+        self.rate = (now, self.env_steps)
+        self.stats_pub.put(P.encode(P.ActorStats(
+            actor=self.spec.actor, role=self.spec.role, incarnation=self.incarnation, host=socket.gethostname()[:64] or "?",
+            pid=os.getpid(), env=self.spec.env, episodes=self.episodes, env_steps=self.env_steps,
+            successes=self.successes, collisions=self.collisions, timeouts=self.timeouts,
+            mean_return=float(np.mean(self.returns)) if self.returns else 0.0,
+            steps_per_s=self.steps_per_s, applied_version=max(self.version, 0),
+            restarts=self.spec.restarts)))
+
+    def run(self) -> None:
+        if not self.wait_for_weights():
+            return
+        self.log(f"{self.spec.actor} ({self.spec.role}, {self.spec.env}): flying with weights v{self.version}")
+        if self.spec.role == "eval":
+            self.evaluate_forever()
+        else:
+            self.train_forever()
+
+    def close(self) -> None:
+        self.link.close()
+        self.token.undeclare()
+
+
+def actor_main(spec: ActorSpec) -> None:
+    """Entry point of a spawned actor process. SIGINT/SIGTERM end it cleanly;
+    exit code 3 asks the supervisor for a restart (the run's config changed)."""
+    import torch
+
+    from navctl.common.bus import open_session
+
+    torch.set_num_threads(1)  # N actors share the machine's cores with the learner
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    log = lambda m: print(m, flush=True)  # noqa: E731
+    session = open_session("peer", connect=spec.connect,
+                           config_file=Path(spec.zenoh_config) if spec.zenoh_config else None)
+    actor = Actor(spec, session, stop, log)
+    code = 0
+    try:
+        actor.run()
+    except ConfigChanged as e:
+        log(f"{spec.actor}: {e}; restarting")
+        code = 3
+    finally:
+        actor.close()
+        session.close()
+    if code:
+        raise SystemExit(code)

@@ -1,0 +1,346 @@
+"""The distributed learner: `navctl learner up`.
+
+Threads, and why each exists:
+- Zenoh callbacks (Zenoh's own threads) only decode and enqueue: a slow
+  callback would stall the session's receive path (REFERENCES). Rejected
+  messages are counted and logged now and then; nothing malformed reaches
+  the replay.
+- The inserter moves batches from the queue into the master/sub replay
+  (navctl.learner.ingest: sequence gaps, duplicates, stale policy versions),
+  waiting while inserts are ahead of the samples-per-insert limiter.
+- The trainer runs the HTARADrQ updates of navctl.learner.core: one update of
+  the sub-policy furthest behind its share of the inserted transitions
+  (serial Algorithm 1 updates the one that acted, which comes to the same
+  proportion), 30 master updates per finished episode, and it publishes
+  weights every `publish_every` updates. Checkpoints are written by this
+  thread too, between two updates, so they never hold a torn optimiser step.
+- The main thread publishes `LearnerStatus` every second (it carries the
+  actors' flow control: `insert_credit`, and the master's epsilon), writes
+  progress and metrics, asks for checkpoints, and handles the stop.
+
+The weights key also has a queryable, so an actor that joins late gets the
+current weights at once instead of waiting for the next publication.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from navctl.common import checkpoint
+from navctl.common import protocol as P
+from navctl.common.baselines import EvalResult
+from navctl.common.config import TrainConfig
+from navctl.learner.core import HTARADrQ
+from navctl.learner.ingest import Ingest, RateLimiter
+from navctl.learner.metrics import Metrics
+
+FREE_CREDIT = 1_000_000  # what "no limit" looks like to an actor
+
+
+@dataclass
+class LearnerOptions:
+    run: str
+    out: Path
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    zenoh_config: Path | None = None
+    resume: bool = False
+    free_running: bool = False          # update as fast as possible, ignoring the insert ratio
+    publish_every: int = 20             # W: sub updates between weight publications
+    max_policy_lag: int | None = 5_000  # drop batches acted with weights this many versions old
+    checkpoint_every_s: float = 300.0
+    status_every_s: float = 1.0
+    log_every_s: float = 10.0
+    final_eval_wait_s: float = 300.0    # at the budget's end, wait this long for an evaluator's last report
+    expect_evaluator: bool = False      # wait for it even if it has not been seen yet (local actors)
+    queue_batches: int = 2_048
+    slack: int = 500                    # transitions inserts may run ahead of updates (and back)
+    device: str = "cpu"
+
+
+class Learner:
+    def __init__(self, cfg: TrainConfig, opts: LearnerOptions, env: str = "?", seed: int = 0,
+                 log: Callable[[str], None] = print):
+        self.opts, self.log = opts, log
+        out = Path(opts.out)
+        if not opts.resume and (out / "checkpoints" / "latest").exists():
+            raise checkpoint.CheckpointError(f"{out} already holds a run: pass --resume or another --out")
+        self.cfg = cfg
+        self.algo = HTARADrQ(cfg, seed, device=opts.device)
+        if opts.resume:
+            self.algo.load(out)
+            log(f"resumed {checkpoint.resolve(out)} at step {self.algo.counters.env_steps}, "
+                f"weights v{self.algo.counters.version}")
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "config.json").write_text(cfg.to_json())
+            (out / "run.json").write_text(json.dumps({"algo": cfg.algo.name, "env": env, "seed": seed,
+                                                      "run": opts.run, "mode": "distributed"}))
+        log(self.algo.replay.describe())
+        self.keys = P.Keys(opts.run)
+        self.ingest = Ingest(self.algo.replay, cfg.effective_m, opts.max_policy_lag)
+        self.limiter = RateLimiter(None if opts.free_running else 1.0 / cfg.update_every,
+                                   min_inserts=cfg.seed_steps, slack=opts.slack)
+        self.inbox: queue.Queue[P.Experience] = queue.Queue(opts.queue_batches)
+        self.queued_transitions = 0       # in the inbox, not yet inserted (callback and inserter change it)
+        self.queued_lock = threading.Lock()
+        self.learning_episode_ends = 0  # episode ends after the seed phase (written by the inserter only)
+        self.overflow = 0
+        self.rejected = 0
+        self.lag_ema = 0.0
+        self.actor_stats: dict[str, P.ActorStats] = {}
+        self.evals: "queue.Queue[P.EvalReport]" = queue.Queue()
+        self.stop = threading.Event()
+        self.want_checkpoint = threading.Event()
+        self.checkpointed = threading.Event()
+        self.weights_msg = b""
+        self.error: BaseException | None = None
+        self.config_json = cfg.to_json()
+
+    # -- bus callbacks: decode and enqueue only --------------------------------
+
+    def _reject(self, e: P.ProtocolError) -> None:
+        self.rejected += 1
+        if self.rejected in (1, 10, 100) or self.rejected % 1000 == 0:
+            self.log(f"rejected {self.rejected} message(s); latest: {e}")
+
+    def _on_experience(self, sample) -> None:
+        try:
+            msg = P.decode(sample.payload.to_bytes(), "experience")
+            if P.actor_of(sample.key_expr) != msg.actor:
+                raise P.ProtocolError(f"experience of {msg.actor!r} published under {sample.key_expr}")
+        except P.ProtocolError as e:
+            self._reject(e)
+            return
+        try:
+            self.inbox.put_nowait(msg)
+            with self.queued_lock:
+                self.queued_transitions += len(msg.sub_obs)
+        except queue.Full:  # actors outran the credit they were given: last resort, counted
+            self.overflow += 1
+
+    def _on_stats(self, sample) -> None:
+        try:
+            msg = P.decode(sample.payload.to_bytes(), "stats")
+        except P.ProtocolError as e:
+            self._reject(e)
+            return
+        self.actor_stats[msg.actor] = msg
+
+    def _on_eval(self, sample) -> None:
+        try:
+            self.evals.put(P.decode(sample.payload.to_bytes(), "eval"))
+        except P.ProtocolError as e:
+            self._reject(e)
+
+    def _on_weights_query(self, query) -> None:
+        if self.weights_msg:
+            query.reply(self.keys.weights, self.weights_msg)
+
+    # -- threads ---------------------------------------------------------------
+
+    def _inserter(self) -> None:
+        c, algo = self.algo.counters, self.algo
+        while not self.stop.is_set():
+            try:
+                msg = self.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            while not self.limiter.may_insert(sum(c.sub_updates), c.env_steps) and not self.stop.is_set():
+                time.sleep(0.002)
+            with algo.lock:
+                try:
+                    ends = self.ingest.counts.episode_ends
+                    added = self.ingest.insert(msg, c.version)
+                    ends = self.ingest.counts.episode_ends - ends
+                except ValueError as e:  # a misconfigured actor (frame size): refused whole
+                    self._reject(P.ProtocolError(str(e)))
+                    ends = added = 0
+            with self.queued_lock:
+                self.queued_transitions -= len(msg.sub_obs)
+            c.episodes += ends
+            if c.env_steps >= self.cfg.seed_steps:
+                self.learning_episode_ends += ends  # Algorithm 1: 30 master updates each
+            c.env_steps += added
+            if added:
+                self.lag_ema = 0.95 * self.lag_ema + 0.05 * (c.version - msg.policy_version)
+
+    def _trainer(self) -> None:
+        c, algo, cfg = self.algo.counters, self.algo, self.cfg
+        last_published, master_done = -1, 0
+        while not self.stop.is_set():
+            if self.want_checkpoint.is_set():
+                self._save()
+            did = False
+            updates = sum(c.sub_updates)
+            if self.limiter.may_update(updates, c.env_steps):
+                deficit = np.array(self.ingest.per_sub) / cfg.update_every - np.array(c.sub_updates)
+                for k in np.argsort(-deficit):
+                    if algo.update_sub(int(k)) is not None:
+                        did = True
+                        break
+            owed = self.learning_episode_ends * cfg.master_updates - master_done
+            if owed > 0 and algo.update_master(1) is not None:
+                master_done += 1
+                did = True
+            if c.version - last_published >= self.opts.publish_every:
+                self.publish_weights()
+                last_published = c.version
+            if not did:
+                time.sleep(0.002)
+
+    def publish_weights(self) -> None:
+        c = self.algo.counters
+        agent = self.algo.make_agent(0)
+        self.weights_msg = P.encode(P.Weights(version=c.version, algo=self.cfg.algo.name,
+                                              config=self.config_json, tensors=agent.weights_blob()))
+        self.weights_pub.put(self.weights_msg)
+
+    def _save(self) -> None:
+        self.algo.save(self.opts.out, {"mode": "distributed"})
+        self.want_checkpoint.clear()
+        self.checkpointed.set()
+
+    # -- status ----------------------------------------------------------------
+
+    def status(self, updates_per_s: float, ingest_per_s: float) -> P.LearnerStatus:
+        c, ing = self.algo.counters, self.ingest.counts
+        updates = sum(c.sub_updates)
+        if c.env_steps >= self.cfg.total_steps:
+            credit = 0  # the budget is spent: actors hold on
+        elif self.limiter.ratio is None:
+            credit = FREE_CREDIT
+        elif c.env_steps < self.cfg.seed_steps:
+            credit = self.cfg.seed_steps - c.env_steps + self.opts.slack
+        else:
+            credit = int(updates / self.limiter.ratio) + self.cfg.seed_steps + self.opts.slack
+            credit -= c.env_steps + self.queued_transitions
+        rings = self.algo.replay.sub
+        return P.LearnerStatus(
+            run=self.opts.run, algo=self.cfg.algo.name, version=c.version, updates=updates,
+            env_steps=c.env_steps, replay_fill=sum(len(r) for r in rings) / sum(r.capacity for r in rings),
+            updates_per_s=updates_per_s, ingest_per_s=ingest_per_s, lost_batches=ing.lost + self.overflow,
+            stale_dropped=ing.stale, rejected=self.rejected, policy_lag=self.lag_ema,
+            epsilon=self.algo.epsilon(), insert_credit=max(0, credit))
+
+    def _progress(self, st: P.LearnerStatus, steps_per_s: float, metrics: Metrics,
+                  last: dict[str, tuple[int, int]]) -> None:
+        """One console line and one metrics record; episode outcomes come from
+        the actors' cumulative stats (differences since the last line)."""
+        eps = wins = crashes = 0
+        for s in self.actor_stats.values():
+            if s.role != "train":
+                continue
+            e0, w0 = last.get(s.incarnation, (0, 0))
+            eps, wins = eps + s.episodes - e0, wins + s.successes - w0
+            last[s.incarnation] = (s.episodes, s.successes)
+            crashes += s.collisions
+        success = wins / eps if eps else float("nan")
+        ing = self.ingest.counts
+        metrics.write("train", st.env_steps, {
+            "updates": st.updates, "version": st.version, "updates_per_s": st.updates_per_s,
+            "env_steps_per_s": steps_per_s, "replay_fill": st.replay_fill, "lost_batches": st.lost_batches,
+            "stale_dropped": st.stale_dropped, "rejected": st.rejected, "policy_lag": st.policy_lag,
+            "epsilon": st.epsilon, "episodes": self.algo.counters.episodes, "actors": len(self.actor_stats),
+            "duplicates": ing.duplicate, "orphaned": ing.orphaned,
+            **({"success_recent": success} if eps else {})})
+        left = self.cfg.total_steps - st.env_steps
+        eta = left / steps_per_s / 60 if steps_per_s > 0 else float("inf")
+        self.log(f"step {st.env_steps:>7}/{self.cfg.total_steps}  v{st.version}  upd {st.updates}  "
+                 f"success {'  - ' if not eps else f'{success:4.0%}'}  {st.ingest_per_s:5.1f} steps/s  "
+                 f"{st.updates_per_s:5.1f} upd/s  replay {st.replay_fill:4.0%}  lost {st.lost_batches}  "
+                 f"stale {st.stale_dropped}  lag {st.policy_lag:5.0f}  actors {len(self.actor_stats)}  "
+                 f"eta {eta:5.1f} min")
+
+    # -- the run ---------------------------------------------------------------
+
+    def run(self, stop: Callable[[], bool] = lambda: False) -> HTARADrQ:
+        """Serve until `stop()` or the run's env-step budget is reached; then
+        finish the update in flight, checkpoint and close the session."""
+        from navctl.common.bus import open_session
+
+        opts, c = self.opts, self.algo.counters
+        session = open_session("peer", opts.listen, opts.connect, opts.zenoh_config)
+        metrics = Metrics(opts.out, total=self.cfg.total_steps, log=self.log)
+        self.weights_pub = session.declare_publisher(self.keys.weights, **P.zenoh_qos("weights"))
+        status_pub = session.declare_publisher(self.keys.learner_status, **P.zenoh_qos("learner_status"))
+        decls = [session.declare_subscriber(self.keys.experience_all, self._on_experience),
+                 session.declare_subscriber(self.keys.stats_all, self._on_stats),
+                 session.declare_subscriber(self.keys.eval_reports, self._on_eval),
+                 session.declare_queryable(self.keys.weights, self._on_weights_query)]
+        self.publish_weights()
+        token = session.liveliness().declare_token(self.keys.alive_learner)
+        threads = [threading.Thread(target=self._guard(f), name=f.__name__, daemon=True)
+                   for f in (self._inserter, self._trainer)]
+        for t in threads:
+            t.start()
+        where = ([f"listening on {', '.join(opts.listen)}"] if opts.listen else []) + \
+            ([f"connected to {', '.join(opts.connect)}"] if opts.connect else [])
+        self.log(f"learner of run {opts.run!r} ({self.cfg.algo.name}) up, " + (", ".join(where) or "on its config's bus"))
+        t_last = t_log = t_ckpt = time.monotonic()
+        u_last, s_last = sum(c.sub_updates), c.env_steps
+        s_log = c.env_steps
+        seen: dict[str, tuple[int, int]] = {}
+        final_eval = self.cfg.total_steps // self.cfg.eval_every * self.cfg.eval_every
+        last_eval, budget_end = -1, None
+        try:
+            while not stop() and self.error is None:
+                if c.env_steps >= self.cfg.total_steps:  # done, once an evaluator (if any) had its last say
+                    budget_end = budget_end or time.monotonic()
+                    evaluator = opts.expect_evaluator or any(s.role == "eval" for s in self.actor_stats.values())
+                    if (not evaluator or last_eval >= final_eval
+                            or time.monotonic() - budget_end > opts.final_eval_wait_s):
+                        break
+                time.sleep(opts.status_every_s)
+                now = time.monotonic()
+                dt, updates = now - t_last, sum(c.sub_updates)
+                st = self.status((updates - u_last) / dt, (c.env_steps - s_last) / dt)
+                t_last, u_last, s_last = now, updates, c.env_steps
+                status_pub.put(P.encode(st))
+                while not self.evals.empty():
+                    r = self.evals.get()
+                    last_eval = max(last_eval, r.step)
+                    crash = None if r.mean_collision_steps < 0 else r.mean_collision_steps
+                    metrics.eval(r.step, EvalResult(r.episodes, r.success_rate, r.collision_rate,
+                                                    r.timeout_rate, crash, r.mean_return, r.mean_steps, []))
+                if now - t_log >= opts.log_every_s:
+                    self._progress(st, (c.env_steps - s_log) / (now - t_log), metrics, seen)
+                    t_log, s_log = now, c.env_steps
+                if now - t_ckpt >= opts.checkpoint_every_s:
+                    t_ckpt = now
+                    self.want_checkpoint.set()
+        finally:
+            self.stop.set()
+            for t in threads:
+                t.join(timeout=60)
+            if self.error is None:
+                now = time.monotonic()
+                self._progress(self.status(0.0, 0.0), (c.env_steps - s_log) / max(now - t_log, 1e-9), metrics, seen)
+                self._save()
+                self.log(f"checkpoint at step {c.env_steps}, weights v{c.version} -> {checkpoint.resolve(opts.out)}")
+            token.undeclare()
+            for d in decls:
+                d.undeclare()
+            metrics.close()
+            session.close()
+        if self.error is not None:
+            raise self.error
+        return self.algo
+
+    def _guard(self, fn: Callable[[], None]) -> Callable[[], None]:
+        """A worker thread that fails stops the learner instead of dying silently."""
+        def run() -> None:
+            try:
+                fn()
+            except BaseException as e:  # noqa: BLE001 - re-raised by run()
+                self.error = e
+                self.stop.set()
+        return run

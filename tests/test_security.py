@@ -1,0 +1,98 @@
+"""The secured bus: a `navctl router` with user/password authentication and
+navctl's access-control rules, real clients on loopback."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+
+import pytest
+import zenoh
+
+from navctl.common import protocol as P
+from navctl.common.bus import free_tcp_endpoint, open_session, secure_config
+from test_cli import NAVCTL
+
+USERS = {"learner": "l-secret", "actor": "a-secret", "pilot": "p-secret"}
+
+
+def client(tmp_path, endpoint: str, user: str | None, password: str | None = None) -> zenoh.Session:
+    role = {"learner": "learner", "actor": "actor", "pilot": "vehicle"}.get(user or "", "actor")
+    cfg = secure_config(role, "usrpwd", endpoints=[endpoint], user=user or "", password=password or "")
+    if user is None:
+        del cfg["transport"]
+    path = tmp_path / f"{user}-{time.monotonic_ns()}.json5"
+    path.write_text(json.dumps(cfg))
+    return open_session("client", connect=[endpoint], config_file=path)
+
+
+def collect(session: zenoh.Session, key: str) -> list[bytes]:
+    got: list[bytes] = []
+    session.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
+    return got
+
+
+@pytest.fixture()
+def router(tmp_path):
+    endpoint = free_tcp_endpoint()
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
+    cfg = tmp_path / "router.json5"
+    cfg.write_text(json.dumps(secure_config("router", "usrpwd", endpoints=[endpoint], dictionary_file=str(users))))
+    proc = subprocess.Popen([NAVCTL, "router", "--listen", endpoint, "--zenoh-config", str(cfg)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert "listening on" in proc.stdout.readline()
+    yield endpoint
+    proc.terminate()
+    proc.wait(timeout=20)
+
+
+def test_acl_lets_each_role_do_its_part_only(tmp_path, router):
+    keys = P.Keys("sec")
+    learner = client(tmp_path, router, "learner", USERS["learner"])
+    actor = client(tmp_path, router, "actor", USERS["actor"])
+    other_actor = client(tmp_path, router, "actor", USERS["actor"])  # a session sees its own puts: use another
+    pilot = client(tmp_path, router, "pilot", USERS["pilot"])
+    vehicle = client(tmp_path, router, "pilot", USERS["pilot"])
+    learner_exp, learner_weights = collect(learner, keys.experience_all), collect(learner, keys.weights)
+    actor_weights = collect(other_actor, keys.weights)
+    vehicle_cmds = collect(vehicle, f"{P.VEHICLE_ROOT}/v1/cmd")
+    actor_cmds = collect(other_actor, f"{P.VEHICLE_ROOT}/v1/cmd")
+    time.sleep(1.0)
+    actor.put(keys.experience("a-0"), b"exp")           # allowed
+    actor.put(keys.weights, b"forged weights")          # only the learner publishes weights
+    learner.put(keys.weights, b"real weights")          # allowed
+    for s in (actor, learner):                          # vehicle keys are closed to both
+        s.put(f"{P.VEHICLE_ROOT}/v1/cmd", b"forged command")
+    pilot.put(f"{P.VEHICLE_ROOT}/v1/cmd", b"pilot command")  # the vehicle side may
+    deadline = time.time() + 5
+    while time.time() < deadline and not (learner_exp and actor_weights and vehicle_cmds):
+        time.sleep(0.05)
+    time.sleep(0.5)  # anything forged would have arrived by now
+    assert learner_exp == [b"exp"]
+    assert actor_weights == [b"real weights"]
+    assert learner_weights == [b"real weights"]
+    assert vehicle_cmds == [b"pilot command"]
+    assert actor_cmds == []  # actors cannot even listen to vehicle keys
+    for s in (learner, actor, other_actor, pilot, vehicle):
+        s.close()
+
+
+def test_without_credentials_nothing_gets_in_or_out(tmp_path, router):
+    keys = P.Keys("sec")
+    for user, password in ((None, None), ("actor", "wrong")):
+        with pytest.raises(zenoh.ZError):  # a client is refused at the door
+            client(tmp_path, router, user, password)
+    learner = client(tmp_path, router, "learner", USERS["learner"])
+    got_exp = collect(learner, keys.experience_all)
+    # a peer without credentials opens (peers do not need a link to start), but the router never lets it in
+    stranger = open_session("peer", connect=[router])
+    got_weights = collect(stranger, keys.weights)
+    time.sleep(1.5)
+    stranger.put(keys.experience("intruder"), b"junk")
+    learner.put(keys.weights, b"real weights")
+    time.sleep(1.5)
+    assert got_exp == [] and got_weights == []
+    stranger.close()
+    learner.close()
