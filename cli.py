@@ -176,9 +176,11 @@ def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resum
         overrides["total_steps"] = steps
     try:
         if resume:
-            if "net" in overrides:
+            cfg = checkpoint.config_of(out)
+            net = overrides.pop("net", {})
+            if net and replace(cfg.net, **{k: tuple(v) if k == "strides" else v for k, v in net.items()}) != cfg.net:
                 _fail("--resume keeps the run's networks: net.* cannot change")
-            cfg = replace(checkpoint.config_of(out), **overrides)
+            cfg = replace(cfg, **overrides)
         else:
             cfg = make_preset(preset, algo, **overrides)
         for e in envs:

@@ -126,6 +126,13 @@ class RateLimiter:
             return False
         return self.ratio is None or updates < self.ratio * (inserts - self.min_inserts) + self.slack * self.ratio
 
+    def credit(self, updates: int, inserts: int) -> int | None:
+        """Inserts `may_insert` allows from here on (None: no limit); actors
+        hear it through the learner's status and hold back instead of flooding."""
+        if self.ratio is None:
+            return None
+        return int(self.min_inserts + updates / self.ratio + self.slack - inserts)
+
     def may_insert(self, updates: int, inserts: int) -> bool:
         if self.ratio is None or inserts < self.min_inserts:
             return True

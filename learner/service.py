@@ -87,8 +87,14 @@ class Learner:
         log(self.algo.replay.describe())
         self.keys = P.Keys(opts.run)
         self.ingest = Ingest(self.algo.replay, cfg.effective_m, opts.max_policy_lag)
+        # The limiter counts from this process's start: a resumed learner has an
+        # empty replay and refills `seed_steps` transitions (with the policy)
+        # before it updates again, as a fresh one does with random actions.
         self.limiter = RateLimiter(None if opts.free_running else 1.0 / cfg.update_every,
                                    min_inserts=cfg.seed_steps, slack=opts.slack)
+        c = self.algo.counters
+        self.start = (sum(c.sub_updates), c.env_steps)
+        self.start_sub = np.array(c.sub_updates)
         self.inbox: queue.Queue[P.Experience] = queue.Queue(opts.queue_batches)
         self.queued_transitions = 0       # in the inbox, not yet inserted (callback and inserter change it)
         self.queued_lock = threading.Lock()
@@ -154,7 +160,7 @@ class Learner:
                 msg = self.inbox.get(timeout=0.1)
             except queue.Empty:
                 continue
-            while not self.limiter.may_insert(sum(c.sub_updates), c.env_steps) and not self.stop.is_set():
+            while not self.limiter.may_insert(*self._since_start()) and not self.stop.is_set():
                 time.sleep(0.002)
             with algo.lock:
                 try:
@@ -180,9 +186,9 @@ class Learner:
             if self.want_checkpoint.is_set():
                 self._save()
             did = False
-            updates = sum(c.sub_updates)
-            if self.limiter.may_update(updates, c.env_steps):
-                deficit = np.array(self.ingest.per_sub) / cfg.update_every - np.array(c.sub_updates)
+            if self.limiter.may_update(*self._since_start()):
+                done = np.array(c.sub_updates) - self.start_sub
+                deficit = np.array(self.ingest.per_sub) / cfg.update_every - done
                 for k in np.argsort(-deficit):
                     if algo.update_sub(int(k)) is not None:
                         did = True
@@ -211,18 +217,21 @@ class Learner:
 
     # -- status ----------------------------------------------------------------
 
+    def _since_start(self) -> tuple[int, int]:
+        """(sub updates, inserted transitions) since this process started."""
+        c = self.algo.counters
+        return sum(c.sub_updates) - self.start[0], c.env_steps - self.start[1]
+
     def status(self, updates_per_s: float, ingest_per_s: float) -> P.LearnerStatus:
         c, ing = self.algo.counters, self.ingest.counts
         updates = sum(c.sub_updates)
+        credit = self.limiter.credit(*self._since_start())
         if c.env_steps >= self.cfg.total_steps:
             credit = 0  # the budget is spent: actors hold on
-        elif self.limiter.ratio is None:
+        elif credit is None:
             credit = FREE_CREDIT
-        elif c.env_steps < self.cfg.seed_steps:
-            credit = self.cfg.seed_steps - c.env_steps + self.opts.slack
         else:
-            credit = int(updates / self.limiter.ratio) + self.cfg.seed_steps + self.opts.slack
-            credit -= c.env_steps + self.queued_transitions
+            credit -= self.queued_transitions
         rings = self.algo.replay.sub
         return P.LearnerStatus(
             run=self.opts.run, algo=self.cfg.algo.name, version=c.version, updates=updates,

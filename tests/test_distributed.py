@@ -83,3 +83,128 @@ def test_train_with_local_actors(tmp_path):
     assert any(r["kind"] == "eval" and r["episodes"] == 2 for r in records)
     assert any(r["kind"] == "train" and r["lost_batches"] == 0 for r in records)
     assert json.loads((run / "run.json").read_text())["mode"] == "distributed"
+
+
+class Bus:
+    """A test's own session on the run's bus: the newest learner status and actor stats."""
+
+    def __init__(self, endpoint: str, run: str):
+        self.session = open_session("peer", connect=[endpoint])
+        self.keys = P.Keys(run)
+        self.status: P.LearnerStatus | None = None
+        self.stats: dict[str, P.ActorStats] = {}
+        self.subs = [self.session.declare_subscriber(self.keys.learner_status, self._on_status),
+                     self.session.declare_subscriber(self.keys.stats_all, self._on_stats)]
+
+    def _on_status(self, sample) -> None:
+        self.status = P.decode(sample.payload.to_bytes(), "learner_status")
+
+    def _on_stats(self, sample) -> None:
+        msg = P.decode(sample.payload.to_bytes(), "stats")
+        self.stats[msg.actor] = msg
+
+    def wait(self, what, timeout: float = 90.0, procs=()):
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            for p in procs:
+                assert p.poll() is None, p.communicate()[1][-2000:]
+            value = what()
+            if value:
+                return value
+            time.sleep(0.1)
+        raise AssertionError(f"timed out; status {self.status}, stats {sorted(self.stats)}")
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_learner_up_actors_status_restarts_and_resume(tmp_path):
+    """The multi-process story on loopback: `learner up` and `actors --n 2`
+    meet; `status --json` shows both; a late session gets weights at once;
+    junk on the experience key is rejected without harm; a killed actor is
+    restarted; the learner stops with a checkpoint on SIGINT and a resumed
+    learner continues counters and weight versions while the same actors
+    reconnect; SIGTERM stops the supervisor and every actor."""
+    endpoint, out, run = free_tcp_endpoint(), tmp_path / "run", "itest"
+    learner_cmd = [NAVCTL, "learner", "up", "--run", run, "--env", "open", "--out", str(out), "--listen", endpoint,
+                   "--steps", "1000000", "--publish-every", "5", "--set", "seed_steps=100", *TINY_SETS]
+    popen = lambda cmd: subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # noqa
+    learner = popen(learner_cmd)
+    actors = popen([NAVCTL, "actors", "--n", "2", "--run", run, "--env", "open", "--connect", endpoint,
+                    "--prefix", "t", "--no-evaluators"])
+    bus = Bus(endpoint, run)
+    try:
+        both = lambda: {"t-0", "t-1"} <= set(bus.stats) and bus.status and bus.status.updates > 0  # noqa
+        bus.wait(both, procs=(learner, actors))
+        # a late joiner asks for the weights and has them within a second
+        t0 = time.monotonic()
+        replies = [r.ok for r in bus.session.get(bus.keys.weights, timeout=1.0) if r.ok is not None]
+        assert time.monotonic() - t0 < 1.0 and len(replies) == 1
+        weights = P.decode(replies[0].payload.to_bytes(), "weights")
+        assert weights.algo == "htaradrq" and json.loads(weights.config)["height"] == 16
+        Agent.fresh(checkpoint_config(weights)).load_weights(weights.tensors)
+        # navctl status --json
+        proc = subprocess.run([NAVCTL, "status", "--run", run, "--connect", endpoint, "--json", "--wait", "2"],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+        doc = json.loads(proc.stdout)
+        assert doc["learner"]["version"] > 0 and doc["learner"]["env_steps"] >= 100
+        ids = {a["id"]: a for a in doc["actors"]}
+        assert {"t-0", "t-1"} <= set(ids) and all(ids[a]["restarts"] == 0 and ids[a]["env"] == "open"
+                                                  for a in ("t-0", "t-1"))
+        # junk and a forged frame size: rejected, counted, the learner goes on
+        pub = bus.session.declare_publisher(bus.keys.experience("t-9"))
+        for junk in (b"", b"\x93\x01\x02", P.encode(P.Weights(1, "x", "{}", b"12345678"))):
+            pub.put(junk)
+        bus.wait(lambda: bus.status.rejected >= 3, procs=(learner, actors))
+        # kill an actor: the supervisor restarts it
+        pid = ids["t-0"]["pid"]
+        os.kill(pid, signal.SIGKILL)
+        bus.wait(lambda: bus.stats["t-0"].restarts == 1 and bus.stats["t-0"].pid != pid, procs=(learner, actors))
+        # SIGINT: the learner checkpoints and exits; the actors wait for it
+        learner.send_signal(signal.SIGINT)
+        _, err = learner.communicate(timeout=120)
+        assert learner.returncode == 0, err[-2000:]
+        before = checkpoint.read_state(out)["state"]["counters"]
+        assert before["env_steps"] > 0 and before["version"] > 0
+        time.sleep(1.0)
+        assert actors.poll() is None
+        # a resumed learner continues the counters; the same actors come back to it
+        bus.status = None
+        learner = popen(learner_cmd + ["--resume"])
+        bus.wait(lambda: bus.status and bus.status.env_steps > before["env_steps"] + 50, procs=(learner, actors))
+        assert bus.status.version >= before["version"]
+        learner.send_signal(signal.SIGINT)
+        assert learner.wait(timeout=120) == 0
+        after = checkpoint.read_state(out)["state"]["counters"]
+        assert after["env_steps"] > before["env_steps"] and after["version"] >= before["version"]
+        # SIGTERM: the supervisor stops every actor and exits
+        pids = [s.pid for s in bus.stats.values()]
+        actors.send_signal(signal.SIGTERM)
+        assert actors.wait(timeout=60) == 0
+        deadline = time.time() + 10
+        while any(_pid_alive(p) for p in pids) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not any(_pid_alive(p) for p in pids)
+    finally:
+        bus.close()
+        for p in (learner, actors):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+def checkpoint_config(weights: P.Weights):
+    from navctl.common.config import TrainConfig
+
+    return TrainConfig.from_dict(json.loads(weights.config))
