@@ -10,8 +10,10 @@ import subprocess
 import time
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from navctl.actors.experience import ExperienceBatcher
 from navctl.common import checkpoint
@@ -85,6 +87,25 @@ def test_train_with_local_actors(tmp_path):
     assert json.loads((run / "run.json").read_text())["mode"] == "distributed"
 
 
+def malformed(n: int):
+    """n hostile payloads: random bytes, truncated msgpack, another schema
+    version, NaN arrays, wrong shapes, one over the size limit."""
+    from test_protocol import experience, stats
+
+    rng = np.random.default_rng(0)
+    good = P.encode(experience())
+    nan = experience()
+    nan.states[0, 0] = np.nan
+    shape = msgpack.unpackb(good, raw=False)
+    shape["frames"]["shape"] = [3, 36, 64]
+    version = {**msgpack.unpackb(P.encode(stats()), raw=False), "v": P.SCHEMA_VERSION + 1}
+    kinds = [lambda: rng.bytes(int(rng.integers(0, 300))), lambda: good[: int(rng.integers(1, len(good)))],
+             lambda: msgpack.packb(version), lambda: P.encode(nan), lambda: msgpack.packb(shape)]
+    for i in range(n - 1):
+        yield kinds[i % len(kinds)]()
+    yield bytes(P.MAX_MESSAGE_BYTES + 1)
+
+
 class Bus:
     """A test's own session on the run's bus: the newest learner status and actor stats."""
 
@@ -131,7 +152,7 @@ def _pid_alive(pid: int) -> bool:
 def test_learner_up_actors_status_restarts_and_resume(tmp_path):
     """The multi-process story on loopback: `learner up` and `actors --n 2`
     meet; `status --json` shows both; a late session gets weights at once;
-    junk on the experience key is rejected without harm; a killed actor is
+    10,000 malformed payloads on each learner key are rejected and counted; a killed actor is
     restarted; the learner stops with a checkpoint on SIGINT and a resumed
     learner continues counters and weight versions while the same actors
     reconnect; SIGTERM stops the supervisor and every actor."""
@@ -139,12 +160,19 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
     learner_cmd = [NAVCTL, "learner", "up", "--run", run, "--env", "open", "--out", str(out), "--listen", endpoint,
                    "--steps", "1000000", "--publish-every", "5", "--set", "seed_steps=100", *TINY_SETS]
     popen = lambda cmd: subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # noqa
-    learner = popen(learner_cmd)
     actors = popen([NAVCTL, "actors", "--n", "2", "--run", run, "--env", "open", "--connect", endpoint,
                     "--prefix", "t", "--no-evaluators"])
     bus = Bus(endpoint, run)
+    learner = None
     try:
-        both = lambda: {"t-0", "t-1"} <= set(bus.stats) and bus.status and bus.status.updates > 0  # noqa
+        # actors started before the learner wait for it (no learner, no bus: nothing to see yet)
+        time.sleep(3.0)
+        assert actors.poll() is None and not bus.stats
+        learner = popen(learner_cmd)
+        # transitions from both arrive, the learner updates, weight versions >= 2 reach both actors
+        both = lambda: (bus.status and bus.status.updates > 0  # noqa: E731
+                        and all(a in bus.stats and bus.stats[a].applied_version >= 2 and bus.stats[a].env_steps > 0
+                                for a in ("t-0", "t-1")))
         bus.wait(both, procs=(learner, actors))
         # a late joiner asks for the weights and has them within a second
         t0 = time.monotonic()
@@ -162,15 +190,25 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
         ids = {a["id"]: a for a in doc["actors"]}
         assert {"t-0", "t-1"} <= set(ids) and all(ids[a]["restarts"] == 0 and ids[a]["env"] == "open"
                                                   for a in ("t-0", "t-1"))
-        # junk and a forged frame size: rejected, counted, the learner goes on
-        pub = bus.session.declare_publisher(bus.keys.experience("t-9"))
-        for junk in (b"", b"\x93\x01\x02", P.encode(P.Weights(1, "x", "{}", b"12345678"))):
-            pub.put(junk)
-        bus.wait(lambda: bus.status.rejected >= 3, procs=(learner, actors))
+        # 10,000 malformed payloads on each key the learner listens to: all rejected, the learner trains on
+        updates = bus.status.updates
+        sent = 0
+        for key in (bus.keys.experience("t-9"), bus.keys.stats("t-9"), bus.keys.eval_reports):
+            pub = bus.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            for payload in malformed(10_000):
+                pub.put(payload)
+                sent += 1
+            pub.undeclare()
+        bus.wait(lambda: bus.status.rejected >= sent, procs=(learner, actors))
+        assert bus.status.rejected == sent
+        bus.wait(lambda: bus.status.updates > updates, procs=(learner, actors))
         # kill an actor: the supervisor restarts it
         pid = ids["t-0"]["pid"]
         os.kill(pid, signal.SIGKILL)
         bus.wait(lambda: bus.stats["t-0"].restarts == 1 and bus.stats["t-0"].pid != pid, procs=(learner, actors))
+        steps = bus.stats["t-0"].env_steps
+        bus.wait(lambda: bus.stats["t-0"].env_steps > steps + 50, procs=(learner, actors))
+        assert bus.status.lost_batches == 0  # the dead process lost what it had not sent, and no more
         # SIGINT: the learner checkpoints and exits; the actors wait for it
         learner.send_signal(signal.SIGINT)
         _, err = learner.communicate(timeout=120)
@@ -184,6 +222,7 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
         learner = popen(learner_cmd + ["--resume"])
         bus.wait(lambda: bus.status and bus.status.env_steps > before["env_steps"] + 50, procs=(learner, actors))
         assert bus.status.version >= before["version"]
+        assert bus.stats["t-0"].restarts == 1 and bus.stats["t-1"].restarts == 0  # reconnected, not restarted
         learner.send_signal(signal.SIGINT)
         assert learner.wait(timeout=120) == 0
         after = checkpoint.read_state(out)["state"]["counters"]
@@ -199,7 +238,7 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
     finally:
         bus.close()
         for p in (learner, actors):
-            if p.poll() is None:
+            if p is not None and p.poll() is None:
                 p.kill()
                 p.wait()
 
