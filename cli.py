@@ -215,6 +215,11 @@ def _run_name(out: Path) -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "-", out.resolve().name)[:64] or "run"
 
 
+def _default_connect(connect: list[str], zenoh_config: Optional[Path]) -> list[str]:
+    """Explicit endpoints, else the config file's, else the local learner's."""
+    return connect or ([] if zenoh_config else ["tcp/127.0.0.1:7447"])
+
+
 RunOpt = typer.Option(..., "--run", help="the run's name on the bus (letters, digits, _ and -)")
 ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint(s) to connect to, e.g. tcp/HOST:7447")
 ZenohConfigOpt = typer.Option(None, "--zenoh-config", help="a Zenoh config file (auth, TLS, access control)")
@@ -336,8 +341,8 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
 @app.command("actors")
 def actors_cmd(n: int = typer.Option(2, "--n", min=1, help="training actor processes"), run: str = RunOpt,
                env: str = typer.Option("A", "--env", help="scene(s); A,B,C spreads the actors over them"),
-               connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--connect",
-                                                 help="the learner's (or a router's) endpoint"),
+               connect: list[str] = typer.Option([], "--connect", help="the learner's (or a router's) endpoint "
+                                                 "(default tcp/127.0.0.1:7447, or the --zenoh-config file's)"),
                zenoh_config: Optional[Path] = ZenohConfigOpt, seed: int = typer.Option(0),
                prefix: Optional[str] = typer.Option(None, help="actor id prefix (default: this host's name)"),
                evaluators: bool = typer.Option(True, help="also run one evaluation actor per scene "
@@ -352,6 +357,7 @@ def actors_cmd(n: int = typer.Option(2, "--n", min=1, help="training actor proce
 
     envs = _envs(env)
     _config("htaradrq", "cpu", None, [], False, Path("."), envs)  # checks the scene names
+    connect = _default_connect(connect, zenoh_config)
     prefix = prefix or re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:48] or "actor"
     try:
         P.check_name("run", run)
@@ -361,13 +367,15 @@ def actors_cmd(n: int = typer.Option(2, "--n", min=1, help="training actor proce
     stop = _stop_on_signals()
     specs = actor_specs(run, envs, n, seed, connect, str(zenoh_config) if zenoh_config else None,
                         evaluators, prefix)
-    typer.echo(f"supervising {len(specs)} actor(s) of run {run!r} on {', '.join(envs)} -> {', '.join(connect)}")
+    typer.echo(f"supervising {len(specs)} actor(s) of run {run!r} on {', '.join(envs)} -> "
+               f"{', '.join(connect) or zenoh_config}")
     Supervisor(specs, typer.echo).run(stop)
 
 
 @app.command()
 def status(run: str = RunOpt,
-           connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--connect", help="a learner or router"),
+           connect: list[str] = typer.Option([], "--connect", help="a learner or router (default "
+                                             "tcp/127.0.0.1:7447, or the --zenoh-config file's)"),
            zenoh_config: Optional[Path] = ZenohConfigOpt,
            wait: float = typer.Option(3.0, min=0.5, help="seconds to listen for status and stats"),
            as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
@@ -383,7 +391,7 @@ def status(run: str = RunOpt,
 
     try:
         keys = P.Keys(run)
-        session = open_session("peer", connect=connect, config_file=zenoh_config)
+        session = open_session("peer", connect=_default_connect(connect, zenoh_config), config_file=zenoh_config)
     except P.ProtocolError as e:
         _fail(str(e))
     except zenoh.ZError as e:
@@ -589,7 +597,8 @@ def plot_attention(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c
 
 
 @app.command()
-def router(listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], help="endpoint(s) to listen on"),
+def router(listen: list[str] = typer.Option([], help="endpoint(s) to listen on (default tcp/0.0.0.0:7447, or "
+                                                    "the --zenoh-config file's)"),
            connect: list[str] = typer.Option([], help="other routers to link with"),
            zenoh_config: Optional[Path] = typer.Option(None, help="a Zenoh config file (auth, TLS, ACL)")) -> None:
     """A Zenoh router (a Python session in router mode) for hosts without zenohd."""
@@ -601,14 +610,47 @@ def router(listen: list[str] = typer.Option(["tcp/0.0.0.0:7447"], help="endpoint
     done = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: done.set())
     signal.signal(signal.SIGTERM, lambda *_: done.set())
+    if not listen and not zenoh_config:
+        listen = ["tcp/0.0.0.0:7447"]
     try:
         session = open_session("router", listen, connect, zenoh_config)
     except Exception as e:  # zenoh reports bad endpoints and configs as generic errors
         _fail(f"cannot start the router: {e}")
-    typer.echo(f"router {session.zid()} listening on {', '.join(listen)}" +
+    typer.echo(f"router {session.zid()} listening on {', '.join(listen) or 'its config endpoints'}" +
                (f", linked to {', '.join(connect)}" if connect else ""))
     done.wait()
     session.close()
+
+
+@app.command("zenoh-config")
+def zenoh_config_cmd(role: str = typer.Option(..., help="router, learner, actor or vehicle"),
+                     auth: str = typer.Option("usrpwd", help="usrpwd (user/password) or mtls (certificates)"),
+                     run: str = typer.Option("*", help="the run the access rules cover (* = every run)"),
+                     endpoint: list[str] = typer.Option([], "--endpoint", help="listen (router) or connect (others)"),
+                     user: str = typer.Option("", help="usrpwd: this process's user name (default: the role)"),
+                     password: str = typer.Option("", help="usrpwd: its password"),
+                     dictionary: str = typer.Option("", help="usrpwd, router: the user:password file"),
+                     ca: str = typer.Option("", help="mtls: the CA certificate"),
+                     cert: str = typer.Option("", help="mtls: this process's certificate"),
+                     key: str = typer.Option("", help="mtls: its private key"),
+                     out: Optional[Path] = typer.Option(None, "--out", "-o", help="write here (default: print)")) -> None:
+    """A Zenoh config for one role of a secured bus: the router enforces
+    navctl's access rules (actors publish only experience and stats, the
+    learner alone weights, vehicle keys closed to both); pass the file to
+    `--zenoh-config`."""
+    from navctl.common.bus import secure_config
+
+    try:
+        doc = secure_config(role, auth, run, endpoint, user, password, dictionary, ca, cert, key)
+    except ValueError as e:
+        _fail(str(e))
+    text = json.dumps(doc, indent=2) + "\n"
+    if out is None:
+        typer.echo(text, nl=False)
+    else:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        typer.echo(f"wrote {out}")
 
 
 @app.command()

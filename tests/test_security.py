@@ -4,6 +4,7 @@ navctl's access-control rules, real clients on loopback."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import time
 
@@ -96,3 +97,62 @@ def test_without_credentials_nothing_gets_in_or_out(tmp_path, router):
     assert got_exp == [] and got_weights == []
     stranger.close()
     learner.close()
+
+
+def _openssl(*args: str, cwd) -> None:
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
+
+
+def _issue(d, ca: str, name: str) -> None:
+    """A key and certificate for `name` (its common name, and SAN localhost) signed by `ca`."""
+    ext = d / f"{name}.ext"
+    ext.write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nextendedKeyUsage=serverAuth,clientAuth\n")
+    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}-key.pem", "-out", f"{name}.csr",
+             "-subj", f"/CN={name}", cwd=d)
+    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}-key.pem",
+             "-CAcreateserial", "-days", "2", "-out", f"{name}.pem", "-extfile", ext.name, cwd=d)
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the test certificates")
+def test_mtls_router_admits_certified_roles_only(tmp_path):
+    d = tmp_path
+    for ca in ("ca", "rogue-ca"):
+        _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{ca}-key.pem", "-out", f"{ca}.pem",
+                 "-days", "2", "-subj", f"/CN={ca}", cwd=d)
+    for name in ("router", "learner", "actor"):
+        _issue(d, "ca", name)
+    _issue(d, "rogue-ca", "intruder")
+    port = free_tcp_endpoint().rsplit(":", 1)[1]
+    files = {}
+    for role, name, ca in (("router", "router", "ca"), ("learner", "learner", "ca"), ("actor", "actor", "ca"),
+                           ("actor", "intruder", "ca")):
+        ep = f"tls/127.0.0.1:{port}" if role == "router" else f"tls/localhost:{port}"
+        cfg = secure_config(role, "mtls", endpoints=[ep], ca=str(d / f"{ca}.pem"), cert=str(d / f"{name}.pem"),
+                            key=str(d / f"{name}-key.pem"))
+        files[name] = d / f"{name}.json5"
+        files[name].write_text(json.dumps(cfg))
+    proc = subprocess.Popen([NAVCTL, "router", "--zenoh-config", str(files["router"])], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert "listening on" in proc.stdout.readline()
+        keys = P.Keys("tls")
+        learner = open_session(config_file=files["learner"])
+        actor = open_session(config_file=files["actor"])
+        other = open_session(config_file=files["actor"])
+        with pytest.raises(zenoh.ZError):  # a certificate from another CA is refused at the door
+            open_session(config_file=files["intruder"])
+        weights, experience = collect(other, keys.weights), collect(learner, keys.experience_all)
+        time.sleep(1.0)
+        actor.put(keys.weights, b"forged weights")
+        actor.put(keys.experience("a-0"), b"exp")
+        learner.put(keys.weights, b"real weights")
+        deadline = time.time() + 5
+        while time.time() < deadline and not (weights and experience):
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert weights == [b"real weights"] and experience == [b"exp"]
+        for s in (learner, actor, other):
+            s.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
