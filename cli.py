@@ -506,6 +506,41 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
     _write_json(json_out, report)
 
 
+@bench_app.command("transport")
+def bench_transport(actors: str = typer.Option("1,2,4", help="receiver counts for the weight broadcast"),
+                    json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
+    """Transitions/s one learner ingests (36x64 and 144x256) and weight-broadcast
+    latency to 1, 2, 4 actor processes (cpu and paper networks)."""
+    from navctl.bus_bench import bench_transport as run
+
+    report = run(tuple(int(n) for n in actors.split(",")))
+    for r in report["ingestion"]:
+        typer.echo(f"ingest {r['frames']}: {r['transitions_per_s']:,.0f} transitions/s ({r['mb_per_s']:.0f} MB/s "
+                   f"of frames), {r['inserted']}/{r['transitions']} inserted, {r['lost_batches']} batches lost")
+    for r in report["broadcast"]:
+        typer.echo(f"weights {r['preset']} ({r['weights_mb']:.1f} MB) to {r['actors']} actor(s): "
+                   f"median {r['latency_ms_median']:.1f} ms, max {r['latency_ms_max']:.1f} ms (received and loaded)")
+    _write_json(json_out, report)
+
+
+@bench_app.command("system")
+def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Option("1,2,4"),
+                 seconds: float = typer.Option(60.0, help="per actor count"),
+                 json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
+    """Learner + N actors training (cpu preset): aggregate env steps/s,
+    updates/s, policy lag; and an actor's speed against the bare env."""
+    from navctl.bus_bench import bench_system as run
+
+    report = run(env, tuple(int(n) for n in actors.split(",")), seconds)
+    for r in report["training"]:
+        typer.echo(f"{r['actors']} actor(s): {r['env_steps_per_s']:.1f} env steps/s, {r['updates_per_s']:.1f} "
+                   f"updates/s, policy lag {r['policy_lag']:.0f} versions, {r['per_actor_steps_per_s']:.1f} "
+                   f"steps/s per actor")
+    typer.echo(f"one actor, learner idle: {report['idle_learner_actor_steps_per_s']:.0f} steps/s vs bare env "
+               f"{report['bare_env_steps_per_s']:.0f} (ratio {report['actor_bus_ratio']:.2f}, goal >= 0.9)")
+    _write_json(json_out, report)
+
+
 @plot_app.command("curves")
 def plot_curves(runs: list[Path] = typer.Argument(..., help="run folders (their metrics.jsonl)"),
                 out: Path = typer.Option(Path("curves.png"), "--out", "-o"),
