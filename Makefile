@@ -1,8 +1,9 @@
 # The two set-up commands of the README. Each creates (or reuses) the virtual
 # environment in .venv, reinstalling it when pyproject.toml changes.
 #   make run   - the main job on its embedded default: HTARADrQ on scene A,
-#                cpu preset, in runs/main (resumed if it exists; Ctrl-C stops
-#                it with a checkpoint, `make run` again continues)
+#                cpu preset, a local learner and 2 actor processes on a
+#                loopback Zenoh bus (no router), in runs/main (resumed if it
+#                exists; Ctrl-C stops it with a checkpoint, `make run` continues)
 #   make test  - the test suite (what .ci/run calls)
 #   make demo  - the quick look: every scene flown by the baselines
 PYTHON ?= python3
@@ -12,6 +13,7 @@ TORCH_SPEC ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
 RUN_DIR ?= runs/main
+ACTORS ?= 2
 
 .PHONY: run test demo venv clean
 
@@ -25,9 +27,9 @@ $(STAMP): pyproject.toml
 
 run: $(STAMP)
 	if [ -f $(RUN_DIR)/checkpoints/latest ]; then \
-		$(VENV)/bin/navctl train --resume --out $(RUN_DIR); \
+		$(VENV)/bin/navctl train --resume --actors $(ACTORS) --out $(RUN_DIR); \
 	else \
-		$(VENV)/bin/navctl train --algo htaradrq --env A --preset cpu --out $(RUN_DIR); \
+		$(VENV)/bin/navctl train --algo htaradrq --env A --preset cpu --actors $(ACTORS) --out $(RUN_DIR); \
 	fi
 
 demo: $(STAMP)

@@ -193,7 +193,7 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float) -> dict
     dt = end[0] - begin[0]
     return {"actors": actors, "env_steps_per_s": (end[1] - begin[1]) / dt, "updates_per_s": (end[2] - begin[2]) / dt,
             "policy_lag": float(np.mean([m[3] for m in marks[len(marks) // 3:]])),
-            "per_actor_steps_per_s": float(np.mean([m[4] for m in marks[len(marks) // 3:]]))}
+            "actor_reported_steps_per_s": float(np.mean([m[4] for m in marks[len(marks) // 3:]]))}
 
 
 def bench_system(env: str = "A", actor_counts=(1, 2, 4), seconds: float = 60.0) -> dict[str, Any]:
@@ -205,5 +205,5 @@ def bench_system(env: str = "A", actor_counts=(1, 2, 4), seconds: float = 60.0) 
     idle = _system_run(preset("cpu", "htaradrq", seed_steps=10 ** 9, total_steps=10 ** 9), env, 1, seconds / 2)
     bare = bench_one(env, 36, 64, 3000)["env_steps_per_s"]
     return {"benchmark": "system", "machine": machine_info(), "env": env, "preset": "cpu", "training": rows,
-            "idle_learner_actor_steps_per_s": idle["per_actor_steps_per_s"], "bare_env_steps_per_s": bare,
-            "actor_bus_ratio": idle["per_actor_steps_per_s"] / bare}
+            "idle_learner_actor_steps_per_s": idle["actor_reported_steps_per_s"], "bare_env_steps_per_s": bare,
+            "actor_bus_ratio": idle["actor_reported_steps_per_s"] / bare}

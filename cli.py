@@ -534,8 +534,7 @@ def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Opti
     report = run(env, tuple(int(n) for n in actors.split(",")), seconds)
     for r in report["training"]:
         typer.echo(f"{r['actors']} actor(s): {r['env_steps_per_s']:.1f} env steps/s, {r['updates_per_s']:.1f} "
-                   f"updates/s, policy lag {r['policy_lag']:.0f} versions, {r['per_actor_steps_per_s']:.1f} "
-                   f"steps/s per actor")
+                   f"updates/s, policy lag {r['policy_lag']:.0f} versions")
     typer.echo(f"one actor, learner idle: {report['idle_learner_actor_steps_per_s']:.0f} steps/s vs bare env "
                f"{report['bare_env_steps_per_s']:.0f} (ratio {report['actor_bus_ratio']:.2f}, goal >= 0.9)")
     _write_json(json_out, report)
