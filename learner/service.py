@@ -106,7 +106,6 @@ class Learner:
         self.evals: "queue.Queue[P.EvalReport]" = queue.Queue()
         self.stop = threading.Event()
         self.want_checkpoint = threading.Event()
-        self.checkpointed = threading.Event()
         self.weights_msg = b""
         self.error: BaseException | None = None
         self.config_json = cfg.to_json()
@@ -213,7 +212,6 @@ class Learner:
     def _save(self) -> None:
         self.algo.save(self.opts.out, {"mode": "distributed"})
         self.want_checkpoint.clear()
-        self.checkpointed.set()
 
     # -- status ----------------------------------------------------------------
 
