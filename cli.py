@@ -561,7 +561,8 @@ def plot_curves(runs: list[Path] = typer.Argument(..., help="run folders (their 
             if rec.get("kind") == "eval" and rec.get(metric) is not None:
                 points.append((rec["step"], float(rec[metric])))
         if points:
-            groups.setdefault(f"{meta['algo']} on {meta['env']}", []).append(points)
+            mode = " (distributed)" if meta.get("mode") == "distributed" else ""
+            groups.setdefault(f"{meta['algo']} on {meta['env']}{mode}", []).append(points)
     if not groups:
         _fail(f"no evaluation with {metric!r} in those runs")
     lines = {}

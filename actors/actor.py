@@ -12,10 +12,11 @@ so its Zenoh session is its own):
    learner's epsilon; newer weights are applied between steps;
 3. cut the stream into `Experience` batches and send them while the learner
    is alive and has insert credit (its samples-per-insert limiter speaks
-   through `LearnerStatus.insert_credit`); otherwise keep them in a bounded
-   local queue and, when that is full, wait: nothing is thrown away while
-   the learner is briefly away, and a learner that is gone for good leaves
-   the actor waiting, not flying blind.
+   through `LearnerStatus.insert_credit`). Out of credit, the actor waits
+   with its batch in hand (flying on would only make the data older); with
+   the learner away, it keeps a bounded local queue and, when that is full,
+   waits: nothing is thrown away while the learner is briefly away, and a
+   learner that is gone for good leaves the actor waiting, not flying blind.
 
 An evaluation actor (`role="eval"`) sends no experience: at every
 `eval_every` env steps of the learner it flies `eval_episodes` deterministic
@@ -58,7 +59,7 @@ class ActorSpec:
     role: str = "train"           # or "eval"
     restarts: int = 0
     batch: int = 32               # sub transitions per Experience message
-    buffer: int = 64              # batches kept while the learner is away or out of credit
+    buffer: int = 64              # batches kept while the learner is away
     stats_every_s: float = 2.0
 
 
@@ -217,14 +218,17 @@ class Actor:
         return self.sent_since_status < link.status.insert_credit
 
     def pump(self) -> None:
-        """Send what the learner will take; wait while the local queue is full."""
+        """Send what the learner will take, then go on flying unless too much
+        waits: a learner that is alive but out of credit makes the actor wait
+        at once (flying ahead would only age the data: policy lag), one that
+        is away lets it fill its local buffer first."""
         while True:
             while self.queue and self.can_send():
                 msg = self.queue.popleft()
                 self.exp_pub.put(P.encode(msg))
                 self.sent_since_status += len(msg.sub_obs)
             self.publish_stats()
-            if len(self.queue) < self.spec.buffer:
+            if len(self.queue) < (self.spec.buffer if not self.link.learner_alive else 1):
                 return
             if self.stop.is_set():
                 raise Stopped

@@ -262,7 +262,7 @@ class Learner:
         left = self.cfg.total_steps - st.env_steps
         eta = left / steps_per_s / 60 if steps_per_s > 0 else float("inf")
         self.log(f"step {st.env_steps:>7}/{self.cfg.total_steps}  v{st.version}  upd {st.updates}  "
-                 f"success {'  - ' if not eps else f'{success:4.0%}'}  {st.ingest_per_s:5.1f} steps/s  "
+                 f"success {'  - ' if not eps else f'{success:4.0%}'}  {steps_per_s:5.1f} steps/s  "
                  f"{st.updates_per_s:5.1f} upd/s  replay {st.replay_fill:4.0%}  lost {st.lost_batches}  "
                  f"stale {st.stale_dropped}  lag {st.policy_lag:5.0f}  actors {len(self.actor_stats)}  "
                  f"eta {eta:5.1f} min")

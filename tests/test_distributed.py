@@ -247,3 +247,14 @@ def checkpoint_config(weights: P.Weights):
     from navctl.common.config import TrainConfig
 
     return TrainConfig.from_dict(json.loads(weights.config))
+
+
+def test_actor_specs_spread_scenes_and_seeds():
+    from navctl.actors.supervisor import actor_specs
+
+    specs = actor_specs("r", ["A", "B", "C"], 4, seed=2, connect=["tcp/127.0.0.1:1"], zenoh_config=None,
+                        evaluators=True, prefix="h")
+    train = [s for s in specs if s.role == "train"]
+    assert [s.env for s in train] == ["A", "B", "C", "A"]
+    assert len({s.seed for s in train}) == 4 and len({s.actor for s in specs}) == len(specs)
+    assert sorted(s.env for s in specs if s.role == "eval") == ["A", "B", "C"]
