@@ -161,15 +161,13 @@ def _parse_sets(sets: list[str]) -> dict:
     return out
 
 
-def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resume: bool, out: Path,
-            envs: list[str]):
+def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resume: bool, out: Path):
     """The run's TrainConfig: a preset with --set overrides, or on --resume the
     checkpoint's own config with them (networks cannot change then)."""
     from dataclasses import replace
 
     from navctl.common import checkpoint
     from navctl.common.config import preset as make_preset
-    from navctl.common.scenes import scene_spec
 
     overrides = _parse_sets(sets)
     if steps is not None:
@@ -183,8 +181,6 @@ def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resum
             cfg = replace(cfg, **overrides)
         else:
             cfg = make_preset(preset, algo, **overrides)
-        for e in envs:
-            scene_spec(e)  # a bad scene name fails here, before any work
     except (ValueError, TypeError, checkpoint.CheckpointError) as e:
         _fail(str(e))
     return cfg
@@ -203,9 +199,17 @@ def _stop_on_signals():
 
 
 def _envs(env: str) -> list[str]:
+    """The scenes of a comma list, checked here so a bad name fails before any work."""
+    from navctl.common.scenes import scene_spec
+
     envs = [e.strip() for e in env.split(",") if e.strip()]
     if not envs:
         _fail("--env names no scene")
+    for e in envs:
+        try:
+            scene_spec(e)
+        except ValueError as err:
+            _fail(str(err))
     return envs
 
 
@@ -243,7 +247,7 @@ def train(algo: str = AlgoOpt,
     from navctl.common import checkpoint
 
     envs = _envs(env)
-    cfg = _config(algo, preset, steps, sets, resume, out, envs)
+    cfg = _config(algo, preset, steps, sets, resume, out)
     stop = _stop_on_signals()
     typer.echo(f"train {cfg.algo.name} on {env} ({preset} preset, {cfg.height}x{cfg.width}, batch "
                f"{cfg.batch_size}) for {cfg.total_steps} steps -> {out}"
@@ -323,7 +327,8 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
         P.check_name("run", run)
     except P.ProtocolError as e:
         _fail(str(e))
-    cfg = _config(algo, preset, steps, sets, resume, out, _envs(env))
+    cfg = _config(algo, preset, steps, sets, resume, out)
+    _envs(env)
     stop = _stop_on_signals()
     if not (listen or connect or zenoh_config):
         listen = ["tcp/127.0.0.1:7447"]
@@ -356,7 +361,6 @@ def actors_cmd(n: int = typer.Option(2, "--n", min=1, help="training actor proce
     from navctl.common import protocol as P
 
     envs = _envs(env)
-    _config("htaradrq", "cpu", None, [], False, Path("."), envs)  # checks the scene names
     connect = _default_connect(connect, zenoh_config)
     prefix = prefix or re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:48] or "actor"
     try:
