@@ -37,11 +37,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from navctl.common import protocol as P
 from navctl.common.agent import Agent, AgentPolicy
 from navctl.common.baselines import EVAL_SEED, run_episodes
 from navctl.common.config import TrainConfig
+from navctl.common.env import UAVNavEnv
 
 WAIT_S = 0.01
 
@@ -77,8 +79,6 @@ class Link:
     message; the flight loop reads them between steps."""
 
     def __init__(self, session, keys: P.Keys, log):
-        import zenoh
-
         self.session, self.keys, self.log = session, keys, log
         self.lock = threading.Lock()
         self.weights: P.Weights | None = None
@@ -92,7 +92,6 @@ class Link:
             session.declare_subscriber(keys.learner_status, self._on_status),
             session.liveliness().declare_subscriber(keys.alive_learner, self._on_alive, history=True),
         ]
-        self._zenoh = zenoh
 
     def _decode(self, sample, kind: str):
         try:
@@ -117,7 +116,7 @@ class Link:
                 self.status, self.status_serial = msg, self.status_serial + 1
 
     def _on_alive(self, sample) -> None:
-        alive = sample.kind == self._zenoh.SampleKind.PUT
+        alive = sample.kind == zenoh.SampleKind.PUT
         if alive and not self.learner_alive:
             self.learner_returned = True  # it may have resumed from an older checkpoint
         self.learner_alive = alive
@@ -135,8 +134,6 @@ class Link:
 
 class Actor:
     def __init__(self, spec: ActorSpec, session, stop: threading.Event, log=print):
-        from navctl.common.env import UAVNavEnv
-
         self.spec, self.session, self.stop, self.log = spec, session, stop, log
         self.keys = P.Keys(spec.run)
         self.incarnation = uuid.uuid4().hex[:12]
@@ -146,7 +143,6 @@ class Actor:
         self.exp_pub = session.declare_publisher(self.keys.experience(spec.actor), **P.zenoh_qos("experience"))
         self.eval_pub = session.declare_publisher(self.keys.eval_reports, **P.zenoh_qos("eval"))
         self.rng = np.random.default_rng(spec.seed)
-        self._env_cls = UAVNavEnv
         self.cfg: TrainConfig | None = None
         self.config_json = ""
         self.agent: Agent | None = None
@@ -241,7 +237,7 @@ class Actor:
         from navctl.actors.experience import ExperienceBatcher
         from navctl.common.rollout import run_episode
 
-        env = self._env_cls(self.spec.env, height=self.cfg.height, width=self.cfg.width)
+        env = UAVNavEnv(self.spec.env, height=self.cfg.height, width=self.cfg.width)
         self.batcher = ExperienceBatcher(self.spec.actor, self.incarnation, lambda: self.version)
 
         def step_hook(d) -> None:
@@ -261,7 +257,7 @@ class Actor:
             env.close()
 
     def evaluate_forever(self) -> None:
-        env = self._env_cls(self.spec.env, height=self.cfg.height, width=self.cfg.width)
+        env = UAVNavEnv(self.spec.env, height=self.cfg.height, width=self.cfg.width)
         next_eval = self.cfg.eval_every  # one that starts late catches up once, then keeps the beat
         try:
             while not self.stop.is_set():
