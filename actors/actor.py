@@ -79,14 +79,14 @@ class Link:
     message; the flight loop reads them between steps."""
 
     def __init__(self, session, keys: P.Keys, log):
-        self.session, self.keys, self.log = session, keys, log
+        self.session, self.keys = session, keys
         self.lock = threading.Lock()
         self.weights: P.Weights | None = None
         self.status: P.LearnerStatus | None = None
         self.status_serial = 0
         self.learner_alive = False
         self.learner_returned = False  # a (re)started learner: accept its weights whatever their version
-        self.rejected = 0
+        self.rejected = P.Rejections(log)
         self._subs = [
             session.declare_subscriber(keys.weights, self._on_weights),
             session.declare_subscriber(keys.learner_status, self._on_status),
@@ -97,9 +97,7 @@ class Link:
         try:
             return P.decode(sample.payload.to_bytes(), kind)
         except P.ProtocolError as e:
-            self.rejected += 1
-            if self.rejected in (1, 10, 100) or self.rejected % 1000 == 0:
-                self.log(f"rejected {self.rejected} message(s); latest: {e}")
+            self.rejected.add(e)
             return None
 
     def _on_weights(self, sample) -> None:

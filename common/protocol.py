@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Callable
 
 import msgpack
 import numpy as np
@@ -33,6 +33,19 @@ NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")  # run, actor and vehicle ids: no k
 
 class ProtocolError(ValueError):
     """A message that must be rejected, with the reason in words."""
+
+
+class Rejections:
+    """Rejected messages of a long-running process: counted, and logged at the
+    1st, 10th, 100th and every 1000th so a flood cannot flood the log too."""
+
+    def __init__(self, log: Callable[[str], None]):
+        self.count, self.log = 0, log
+
+    def add(self, error: Exception) -> None:
+        self.count += 1
+        if self.count in (1, 10, 100) or self.count % 1000 == 0:
+            self.log(f"rejected {self.count} message(s); latest: {error}")
 
 
 def check_name(kind: str, name: str) -> str:

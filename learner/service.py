@@ -93,14 +93,13 @@ class Learner:
         self.limiter = RateLimiter(None if opts.free_running else 1.0 / cfg.update_every,
                                    min_inserts=cfg.seed_steps, slack=opts.slack)
         c = self.algo.counters
-        self.start = (sum(c.sub_updates), c.env_steps)
-        self.start_sub = np.array(c.sub_updates)
+        self.start_sub, self.start_steps = np.array(c.sub_updates), c.env_steps
         self.inbox: queue.Queue[P.Experience] = queue.Queue(opts.queue_batches)
         self.queued_transitions = 0       # in the inbox, not yet inserted (callback and inserter change it)
         self.queued_lock = threading.Lock()
         self.learning_episode_ends = 0  # episode ends after the seed phase (written by the inserter only)
         self.overflow = 0
-        self.rejected = 0
+        self.rejections = P.Rejections(log)
         self.lag_ema = 0.0
         self.actor_stats: dict[str, P.ActorStats] = {}
         self.evals: "queue.Queue[P.EvalReport]" = queue.Queue()
@@ -112,18 +111,13 @@ class Learner:
 
     # -- bus callbacks: decode and enqueue only --------------------------------
 
-    def _reject(self, e: P.ProtocolError) -> None:
-        self.rejected += 1
-        if self.rejected in (1, 10, 100) or self.rejected % 1000 == 0:
-            self.log(f"rejected {self.rejected} message(s); latest: {e}")
-
     def _on_experience(self, sample) -> None:
         try:
             msg = P.decode(sample.payload.to_bytes(), "experience")
             if P.actor_of(sample.key_expr) != msg.actor:
                 raise P.ProtocolError(f"experience of {msg.actor!r} published under {sample.key_expr}")
         except P.ProtocolError as e:
-            self._reject(e)
+            self.rejections.add(e)
             return
         try:
             self.inbox.put_nowait(msg)
@@ -136,7 +130,7 @@ class Learner:
         try:
             msg = P.decode(sample.payload.to_bytes(), "stats")
         except P.ProtocolError as e:
-            self._reject(e)
+            self.rejections.add(e)
             return
         self.actor_stats[msg.actor] = msg
 
@@ -144,7 +138,7 @@ class Learner:
         try:
             self.evals.put(P.decode(sample.payload.to_bytes(), "eval"))
         except P.ProtocolError as e:
-            self._reject(e)
+            self.rejections.add(e)
 
     def _on_weights_query(self, query) -> None:
         if self.weights_msg:
@@ -167,7 +161,7 @@ class Learner:
                     added = self.ingest.insert(msg, c.version)
                     ends = self.ingest.counts.episode_ends - ends
                 except ValueError as e:  # a misconfigured actor (frame size): refused whole
-                    self._reject(P.ProtocolError(str(e)))
+                    self.rejections.add(P.ProtocolError(str(e)))
                     ends = added = 0
             with self.queued_lock:
                 self.queued_transitions -= len(msg.sub_obs)
@@ -218,7 +212,7 @@ class Learner:
     def _since_start(self) -> tuple[int, int]:
         """(sub updates, inserted transitions) since this process started."""
         c = self.algo.counters
-        return sum(c.sub_updates) - self.start[0], c.env_steps - self.start[1]
+        return sum(c.sub_updates) - int(self.start_sub.sum()), c.env_steps - self.start_steps
 
     def status(self, updates_per_s: float, ingest_per_s: float) -> P.LearnerStatus:
         c, ing = self.algo.counters, self.ingest.counts
@@ -235,7 +229,7 @@ class Learner:
             run=self.opts.run, algo=self.cfg.algo.name, version=c.version, updates=updates,
             env_steps=c.env_steps, replay_fill=sum(len(r) for r in rings) / sum(r.capacity for r in rings),
             updates_per_s=updates_per_s, ingest_per_s=ingest_per_s, lost_batches=ing.lost + self.overflow,
-            stale_dropped=ing.stale, rejected=self.rejected, policy_lag=self.lag_ema,
+            stale_dropped=ing.stale, rejected=self.rejections.count, policy_lag=self.lag_ema,
             epsilon=self.algo.epsilon(), insert_credit=max(0, credit))
 
     def _progress(self, st: P.LearnerStatus, steps_per_s: float, metrics: Metrics,
