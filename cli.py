@@ -582,10 +582,14 @@ def plot_curves(runs: list[Path] = typer.Argument(..., help="run folders (their 
 
 @plot_app.command("bars")
 def plot_bars(evals: list[Path] = typer.Argument(..., help="JSON files of navctl eval / env rollout --out"),
-              out: Path = typer.Option(Path("outcomes.png"), "--out", "-o")) -> None:
+              out: Path = typer.Option(Path("outcomes.png"), "--out", "-o"),
+              labels: list[str] = typer.Option([], "--label", help="bar labels in the files' order "
+                                                                   "(default: each file's algo or policy)")) -> None:
     """Success / collision / timeout bars per policy and scene (Fig. 6)."""
     from navctl.common.figures import outcome_bars
 
+    if labels and len(labels) != len(evals):
+        _fail(f"{len(labels)} --label for {len(evals)} files")
     rows = []
     for path in evals:
         try:
@@ -594,6 +598,8 @@ def plot_bars(evals: list[Path] = typer.Argument(..., help="JSON files of navctl
                          **{k: doc[k] for k in ("success_rate", "collision_rate", "timeout_rate")}})
         except (OSError, ValueError, KeyError) as e:
             _fail(f"{path} is not an evaluation result: {e}")
+    for row, label in zip(rows, labels):
+        row["label"] = label
     outcome_bars(rows, out, "test episodes by outcome")
     typer.echo(f"wrote {out}")
 

@@ -74,3 +74,14 @@ def test_bench_learner_writes_update_rates(tmp_path):
     assert "sub-policy updates/s" in proc.stdout and "batch 32, 36x64" in proc.stdout
     row = json.loads(out.read_text())["results"][0]
     assert row["sub_updates_per_s"] > 0 and row["master_updates_per_s"] > 0 and row["averaged_k"] == 5
+
+
+def test_plot_bars_takes_labels(tmp_path):
+    greedy = tmp_path / "greedy.json"
+    navctl("env", "rollout", "--env", "open", "--episodes", "2", "--height", "16", "--width", "24",
+           "--out", str(greedy))
+    png = tmp_path / "bars.png"
+    navctl("plot", "bars", str(greedy), str(greedy), "--label", "one", "--label", "two", "--out", str(png))
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    proc = navctl("plot", "bars", str(greedy), "--label", "one", "--label", "two", "--out", str(png), check=False)
+    assert proc.returncode == 2 and "2 --label for 1 files" in proc.stderr
