@@ -39,11 +39,13 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from navctl.actors.experience import ExperienceBatcher
 from navctl.common import protocol as P
 from navctl.common.agent import Agent, AgentPolicy
 from navctl.common.baselines import EVAL_SEED, run_episodes
 from navctl.common.config import TrainConfig
 from navctl.common.env import UAVNavEnv
+from navctl.common.rollout import run_episode
 
 WAIT_S = 0.01
 
@@ -232,9 +234,6 @@ class Actor:
             self.apply_weights()
 
     def train_forever(self) -> None:
-        from navctl.actors.experience import ExperienceBatcher
-        from navctl.common.rollout import run_episode
-
         env = UAVNavEnv(self.spec.env, height=self.cfg.height, width=self.cfg.width)
         self.batcher = ExperienceBatcher(self.spec.actor, self.incarnation, lambda: self.version)
 
