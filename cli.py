@@ -12,6 +12,13 @@ from typing import Optional
 
 import typer
 
+from navctl.clikit import ConnectOpt, ZenohConfigOpt
+from navctl.clikit import default_connect as _default_connect
+from navctl.clikit import fail as _fail
+from navctl.clikit import stop_on_signals as _stop_on_signals
+from navctl.clikit import write_json as _write_json
+from navctl.deploy.commands import deploy_app
+
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_show_locals=False,
                   help="navctl: train HTARADrQ UAV navigation policies and fly them.")
 env_app = typer.Typer(no_args_is_help=True, help="The pybullet UAV environments (scenes A, B, C).")
@@ -20,15 +27,11 @@ plot_app = typer.Typer(no_args_is_help=True, help="Figures of the paper from run
 app.add_typer(env_app, name="env")
 app.add_typer(bench_app, name="bench")
 app.add_typer(plot_app, name="plot")
+app.add_typer(deploy_app, name="deploy")
 
 EnvOpt = typer.Option("A", "--env", "-e", help="scene: A, B, C, open (or its name / gymnasium id)")
 SeedOpt = typer.Option(0, "--seed", help="seed of the first episode (episode k uses seed+k)")
 LayoutOpt = typer.Option(0, "--layout-seed", help="layout of the scene; other seeds give unseen layouts")
-
-
-def _fail(message: str) -> None:
-    typer.secho(f"error: {message}", fg="red", err=True)
-    raise typer.Exit(2)
 
 
 def _make_env(scene: str, height: int, width: int, layout_seed: int):
@@ -40,19 +43,12 @@ def _make_env(scene: str, height: int, width: int, layout_seed: int):
         _fail(str(e))
 
 
-def _write_json(path: Optional[Path], obj: dict) -> None:
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(obj, indent=2) + "\n")
-        typer.echo(f"wrote {path}")
-
-
 @env_app.command("list")
 def env_list(as_json: bool = typer.Option(False, "--json", help="print JSON instead of a table")) -> None:
     """The scenes, their gymnasium ids and parameters."""
     from dataclasses import asdict
 
-    from navctl.common.env import EnvConfig
+    from navctl.common.envconfig import EnvConfig
     from navctl.common.scenes import SCENES
 
     rows = []
@@ -186,18 +182,6 @@ def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resum
     return cfg
 
 
-def _stop_on_signals():
-    """SIGINT/SIGTERM set the returned event: long commands finish what is in
-    flight, checkpoint and exit."""
-    import signal
-    import threading
-
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    return stop
-
-
 def _envs(env: str) -> list[str]:
     """The scenes of a comma list, checked here so a bad name fails before any work."""
     from navctl.common.scenes import scene_spec
@@ -219,14 +203,7 @@ def _run_name(out: Path) -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "-", out.resolve().name)[:64] or "run"
 
 
-def _default_connect(connect: list[str], zenoh_config: Optional[Path]) -> list[str]:
-    """Explicit endpoints, else the config file's, else the local learner's."""
-    return connect or ([] if zenoh_config else ["tcp/127.0.0.1:7447"])
-
-
 RunOpt = typer.Option(..., "--run", help="the run's name on the bus (letters, digits, _ and -)")
-ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint(s) to connect to, e.g. tcp/HOST:7447")
-ZenohConfigOpt = typer.Option(None, "--zenoh-config", help="a Zenoh config file (auth, TLS, access control)")
 AlgoOpt = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, htaradrq or switches a+b")
 SetOpt = typer.Option([], "--set", help="override a config field: key=value or net.key=value")
 
@@ -696,6 +673,32 @@ def zenoh_config_cmd(role: str = typer.Option(..., help="router, learner, actor 
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
         typer.echo(f"wrote {out}")
+
+
+@app.command()
+def export(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c", help="a run or checkpoint folder"),
+           onnx: Optional[Path] = typer.Option(None, "--onnx", help="write one ONNX graph here"),
+           policy: Optional[Path] = typer.Option(None, "--policy", help="write a policy-only checkpoint folder "
+                                                                        "here (what models/ ships)")) -> None:
+    """The acting networks alone: as one ONNX graph (config in its metadata)
+    for `navctl deploy pilot --runtime onnx` on a computer without torch,
+    and/or as a small checkpoint folder."""
+    from navctl.common import checkpoint
+    from navctl.deploy.onnx_policy import export as run
+
+    if onnx is None and policy is None:
+        _fail("say what to write: --onnx FILE and/or --policy DIR")
+    try:
+        if onnx is not None:
+            meta = run(checkpoint_path, onnx)
+            typer.echo(f"wrote {onnx} ({onnx.stat().st_size / 1e6:.1f} MB): {meta['config']['algo_name']} "
+                       f"step {meta['step']}")
+        if policy is not None:
+            ck = checkpoint.save_policy(checkpoint_path, policy)
+            size = sum(f.stat().st_size for f in ck.iterdir())
+            typer.echo(f"wrote {policy} ({size / 1e6:.1f} MB)")
+    except checkpoint.CheckpointError as e:
+        _fail(str(e))
 
 
 @app.command()

@@ -51,7 +51,7 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
         return f"tcp/{host}:{s.getsockname()[1]}"
 
 
-ROLES = ("router", "learner", "actor", "vehicle")
+ROLES = ("router", "learner", "actor", "pilot", "ground", "vehicle")
 
 
 def secure_config(role: str, auth: str, run: str = "*", endpoints: Sequence[str] = (), user: str = "",

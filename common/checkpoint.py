@@ -146,3 +146,13 @@ def load_agent(path: Path, seed: int = 0, device: str = "cpu") -> Agent:
     agent = Agent.fresh(config_of(path), seed=seed, device=device)
     load(path, agent.modules(), {}, agent.cfg)
     return agent
+
+
+def save_policy(path: Path, out: Path) -> Path:
+    """The acting networks of a checkpoint alone (no targets, snapshots or
+    optimiser state: a tenth of the size) as a checkpoint folder that
+    `load_agent`, `navctl eval` and the pilot read; for shipping a policy."""
+    doc = read_state(path)
+    agent = load_agent(path)
+    final = save(out, int(doc["step"]), agent.modules(), {}, {"source": doc["path"]}, agent.cfg)
+    return final

@@ -27,58 +27,18 @@ timeout truncates. ``info["outcome"]`` says which ("crash", "arrival",
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, fields, replace
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from navctl.common.envconfig import EnvConfig
 from navctl.common.scenes import Scene, build_scene
 from navctl.common.world import Camera, World
 
 OUTCOMES = ("running", "crash", "arrival", "timeout")
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """Everything about the vehicle, sensor and episode that is not the scene."""
-
-    height: int = 144
-    width: int = 256
-    altitude: float = 1.5          # m, fixed
-    speed: float = 1.0             # m/s forward (paper IV-A)
-    dt: float = 0.5                # s per env step
-    substeps: int = 4              # kinematic / collision samples per step (0.125 m apart)
-    yaw_rate_max_deg: float = 60.0
-    yaw_lag_tau: float = 0.2       # s, first-order lag of the yaw rate
-    uav_radius: float = 0.25       # m, collision sphere
-    arrival_radius: float = 1.0    # m
-    min_separation: float = 8.0    # m between start and goal
-    start_view: float = 3.0        # m of free flight straight ahead at the start
-    hfov_deg: float = 90.0
-    near: float = 0.1
-    far: float = 10.0              # m, camera far plane and default max range
-    max_steps: int | None = None   # None: the scene's own limit
-    grid_resolution: float = 0.25  # m, free-space grid for start/goal sampling
-    passage_radius: float = 0.8    # m, probe that defines flyable free space
-    # sensor realism, all off by default
-    max_range: float | None = None  # m; beyond reads as max range (1.0)
-    depth_noise: float = 0.0        # std of multiplicative Gaussian noise
-    depth_dropout: float = 0.0      # probability a pixel reads 0 (no return)
-
-    def validate(self) -> None:
-        if self.height < 8 or self.width < 8:
-            raise ValueError(f"depth image must be at least 8x8, got {self.height}x{self.width}")
-        if self.substeps < 1 or self.dt <= 0 or self.speed <= 0:
-            raise ValueError("dt, speed and substeps must be positive")
-        if self.speed * self.dt / self.substeps > self.uav_radius:
-            raise ValueError("collision samples would be further apart than the UAV radius: "
-                             "raise substeps")
-        if self.max_range is not None and not 0 < self.max_range <= self.far:
-            raise ValueError(f"max_range must lie in (0, far={self.far}], got {self.max_range}")
-        if not 0 <= self.depth_dropout < 1 or self.depth_noise < 0:
-            raise ValueError("depth_dropout must lie in [0, 1) and depth_noise be >= 0")
 
 
 class UAVNavEnv(gym.Env):
@@ -152,18 +112,12 @@ class UAVNavEnv(gym.Env):
         a = self._check_action(action)
         cfg = self.cfg
         h = cfg.dt / cfg.substeps
-        decay = math.exp(-h / cfg.yaw_lag_tau)
         omega_c = a * self._rate_max
         d_pre = self._distance()
         outcome = "running"
         for _ in range(cfg.substeps):
-            # exact integral of the first-order lag over the substep
-            dyaw = omega_c * h + (self.omega - omega_c) * cfg.yaw_lag_tau * (1.0 - decay)
-            self.omega = omega_c + (self.omega - omega_c) * decay
-            heading = self.yaw + dyaw / 2
-            self.x += cfg.speed * h * math.cos(heading)
-            self.y += cfg.speed * h * math.sin(heading)
-            self.yaw = _wrap(self.yaw + dyaw)
+            self.x, self.y, self.yaw, self.omega = fly(self.x, self.y, self.yaw, self.omega, omega_c, cfg.speed,
+                                                       h, cfg.yaw_lag_tau)
             self.path.append((self.x, self.y))
             if self.world.collides(self.x, self.y):
                 outcome = "crash"
@@ -295,6 +249,19 @@ class UAVNavEnv(gym.Env):
                 "size_m": list(self.scene.size), "obstacles": len(self.scene.obstacles),
                 "max_steps": self.max_steps,
                 "flyable_area_m2": float(self.free_mask.sum() * self.cfg.grid_resolution ** 2)}
+
+
+def fly(x: float, y: float, yaw: float, omega: float, omega_c: float, speed: float, h: float,
+        tau: float) -> tuple[float, float, float, float]:
+    """The vehicle's kinematics over h seconds: the yaw rate omega follows the
+    commanded omega_c through a first-order lag (time constant tau, integrated
+    exactly), the vehicle flies `speed` along its mean heading. Returns the
+    new (x, y, yaw, omega); the env and the simulated vehicle share it."""
+    decay = math.exp(-h / tau)
+    dyaw = omega_c * h + (omega - omega_c) * tau * (1.0 - decay)
+    heading = yaw + dyaw / 2
+    return (x + speed * h * math.cos(heading), y + speed * h * math.sin(heading), _wrap(yaw + dyaw),
+            omega_c + (omega - omega_c) * decay)
 
 
 def _wrap(angle: float) -> float:

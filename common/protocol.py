@@ -116,12 +116,52 @@ def vehicle_keys() -> str:
     return f"{VEHICLE_ROOT}/**"
 
 
+class VehicleKeys:
+    """Key expressions of one vehicle. Who may publish on each is fixed by
+    `access_control`: sensors/bridge the observations and telemetry, the
+    pilot the commands, the ground station control and goals."""
+
+    def __init__(self, vehicle: str):
+        self.vehicle = check_name("vehicle", vehicle)
+        self.base = f"{VEHICLE_ROOT}/{vehicle}"
+
+    @property
+    def obs(self) -> str:
+        return f"{self.base}/obs"
+
+    @property
+    def command(self) -> str:
+        return f"{self.base}/cmd"
+
+    @property
+    def control(self) -> str:
+        return f"{self.base}/control"
+
+    @property
+    def goal(self) -> str:
+        return f"{self.base}/goal"
+
+    @property
+    def telemetry(self) -> str:
+        return f"{self.base}/telemetry"
+
+    @property
+    def bridge(self) -> str:
+        return f"{self.base}/bridge"
+
+    def all(self) -> dict[str, str]:
+        """Message kind -> key, for the flight recorder."""
+        return {"observation": self.obs, "command": self.command, "control": self.control, "goal": self.goal,
+                "telemetry": self.telemetry, "bridge_state": self.bridge}
+
+
 # ---------------------------------------------------------------------------
 # access control
 
 
 def access_control(run: str = "*", learners: tuple[str, ...] = ("learner",), actors: tuple[str, ...] = ("actor",),
-                   vehicles: tuple[str, ...] = ("pilot", "vehicle", "ground"),
+                   pilots: tuple[str, ...] = ("pilot",), grounds: tuple[str, ...] = ("ground",),
+                   vehicles: tuple[str, ...] = ("vehicle",),
                    subject: str = "usernames") -> dict[str, Any]:
     """Zenoh `access_control` rules for a router (default deny), by username
     (or by `subject="cert_common_names"` under mTLS):
@@ -157,17 +197,26 @@ def access_control(run: str = "*", learners: tuple[str, ...] = ("learner",), act
         rule("learner-watch", ["declare_liveliness_subscriber", "liveliness_query"], ["ingress"],
              [alive_actor, alive_learner]),
         rule("learner-see", ["liveliness_token", "reply"], ["egress"], [alive_actor, alive_learner]),
-        # the vehicle side (pilot, bridge, ground station) on its own keys only
-        rule("vehicle-all", ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
-                             "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
-             ["ingress", "egress"], [vehicle_keys()]),
+        # the vehicle side on its own keys only: each role publishes its own
+        # kind (the bridge obeys commands from the pilot and control from the
+        # ground station, nobody else); all of them may listen to all of it
+        rule("pilot-command", ["put"], ["ingress"], [f"{VEHICLE_ROOT}/*/cmd"]),
+        rule("ground-control", ["put"], ["ingress"], [f"{VEHICLE_ROOT}/*/control", f"{VEHICLE_ROOT}/*/goal"]),
+        rule("vehicle-report", ["put"], ["ingress"],
+             [f"{VEHICLE_ROOT}/*/obs", f"{VEHICLE_ROOT}/*/telemetry", f"{VEHICLE_ROOT}/*/bridge"]),
+        rule("vehicle-side-listen", ["declare_subscriber"], ["ingress"], [vehicle_keys()]),
+        rule("vehicle-side-receive", ["put"], ["egress"], [vehicle_keys()]),
     ]
     subjects = [{"id": "actors", subject: list(actors)}, {"id": "learners", subject: list(learners)},
-                {"id": "vehicle-side", subject: list(vehicles)}]
+                {"id": "pilots", subject: list(pilots)}, {"id": "grounds", subject: list(grounds)},
+                {"id": "vehicles", subject: list(vehicles)}]
+    listen = ["vehicle-side-listen", "vehicle-side-receive"]
     policies = [
         {"rules": [r["id"] for r in rules if r["id"].startswith("actor-")], "subjects": ["actors"]},
         {"rules": [r["id"] for r in rules if r["id"].startswith("learner-")], "subjects": ["learners"]},
-        {"rules": ["vehicle-all"], "subjects": ["vehicle-side"]},
+        {"rules": ["pilot-command", *listen], "subjects": ["pilots"]},
+        {"rules": ["ground-control", *listen], "subjects": ["grounds"]},
+        {"rules": ["vehicle-report", *listen], "subjects": ["vehicles"]},
     ]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
@@ -197,6 +246,15 @@ QOS: dict[str, Qos] = {
     # it must not queue behind experience
     "learner_status": Qos("INTERACTIVE_LOW", "DROP", True),
     "eval": Qos("DATA_LOW", "BLOCK", False),
+    # field deployment: commands and ground control go first, whatever else
+    # shares the bus (REFERENCES: p99 4.4 ms at REAL_TIME beside a weight
+    # stream, 76 ms and lost at DATA); a stale command is worthless, so DROP
+    "command": Qos("REAL_TIME", "DROP", True),
+    "control": Qos("REAL_TIME", "BLOCK", True),
+    "goal": Qos("INTERACTIVE_HIGH", "BLOCK", True),
+    "observation": Qos("INTERACTIVE_HIGH", "DROP", True),
+    "telemetry": Qos("INTERACTIVE_LOW", "DROP", True),
+    "bridge_state": Qos("INTERACTIVE_LOW", "DROP", True),
 }
 
 
@@ -368,9 +426,131 @@ class EvalReport:
     kind = "eval"
 
 
-Message = Experience | Weights | ActorStats | LearnerStatus | EvalReport
-MESSAGES = {cls.kind: cls for cls in (Experience, Weights, ActorStats, LearnerStatus, EvalReport)}
+# -- field deployment ---------------------------------------------------------
+# Frames: positions and yaw are ENU in the vehicle's local frame (x east,
+# y north, z up; yaw counter-clockwise from +x), as in the env; the bridge
+# converts to and from MAVLink's NED. Stamps are UNIX seconds: pilot, bridge
+# and sensors must share a clock (NTP/PTP across computers).
+
+CONTROL_ACTIONS = ("arm", "disarm", "offboard", "hold", "resume", "land", "kill")
+
+
+@dataclass
+class Observation:
+    """What the vehicle's sensors saw: one depth frame and the pose."""
+
+    vehicle: str
+    seq: int
+    stamp: float
+    depth: np.ndarray      # (H, W) float32, metres of planar depth, 0 = no return
+    max_range: float       # m: readings at or beyond it mean "nothing nearer"
+    position: np.ndarray   # (3,) float64 ENU, m
+    yaw: float             # rad, ENU
+
+    kind = "observation"
+
+
+@dataclass
+class Command:
+    """One pilot command. `hold` = stop (zero velocity) with the `reason`; a
+    flying command is a yaw rate (deg/s, ENU: + turns left) and a forward
+    speed. `decision` counts policy steps; `obs_seq` is the observation the
+    decision used (-1 none) and `fresh` says the T-frame window restarted
+    there, so a replay can re-run the exact decisions."""
+
+    vehicle: str
+    pilot: str             # the pilot process's incarnation: its seq counts from 0
+    seq: int
+    stamp: float
+    yaw_rate_deg: float
+    speed: float
+    hold: bool
+    reason: str
+    policy_version: int
+    sub_policy: int
+    attention: np.ndarray  # (T,) float32, empty without attention
+    obs_seq: int
+    decision: int
+    fresh: bool
+    goal: np.ndarray       # (2,) float64 ENU: the goal the decision steered for
+
+    kind = "command"
+
+
+@dataclass
+class Control:
+    """A ground-station order (one of CONTROL_ACTIONS) for the bridge. `seq`
+    is the sender's clock in nanoseconds, so orders from successive
+    ground-station processes keep increasing and a replayed one does not."""
+
+    vehicle: str
+    seq: int
+    stamp: float
+    action: str
+
+    kind = "control"
+
+
+@dataclass
+class Goal:
+    vehicle: str
+    seq: int
+    stamp: float
+    x: float  # m, ENU
+    y: float
+
+    kind = "goal"
+
+
+@dataclass
+class Telemetry:
+    """The autopilot's view, from MAVLink, in ENU."""
+
+    vehicle: str
+    stamp: float
+    position: np.ndarray   # (3,) float64
+    velocity: np.ndarray   # (3,) float64
+    attitude: np.ndarray   # (3,) float64 roll, pitch, yaw (rad, ENU yaw)
+    mode: str
+    armed: bool
+    battery: float         # remaining fraction, -1 unknown
+    autopilot: str         # "px4" or "ardupilot"
+
+    kind = "telemetry"
+
+
+@dataclass
+class BridgeState:
+    """The bridge's safety state, once a second and at every change (`event`
+    names the change, "" for the periodic report)."""
+
+    vehicle: str
+    stamp: float
+    state: str             # waiting, active, hold, failsafe
+    event: str
+    command_age: float     # s since the last valid command, -1 none yet
+    setpoints: int         # setpoints sent to the autopilot
+    rejected: int
+    rejects: dict          # reason -> count
+    mode_request: str      # the last mode the bridge asked for, "" none
+
+    kind = "bridge_state"
+
+
+Message = (Experience | Weights | ActorStats | LearnerStatus | EvalReport | Observation | Command | Control | Goal
+           | Telemetry | BridgeState)
+MESSAGES = {cls.kind: cls for cls in (Experience, Weights, ActorStats, LearnerStatus, EvalReport, Observation,
+                                      Command, Control, Goal, Telemetry, BridgeState)}
 _LIMITS = {"weights": MAX_WEIGHTS_BYTES}
+# array fields: (dtype, shape with None = any size)
+_ARRAYS: dict[str, dict[str, tuple[str, tuple]]] = {
+    "experience": _EXPERIENCE_ARRAYS,
+    "observation": {"depth": ("<f4", (None, None)), "position": ("<f8", (3,))},
+    "command": {"attention": ("<f4", (None,)), "goal": ("<f8", (2,))},
+    "telemetry": {"position": ("<f8", (3,)), "velocity": ("<f8", (3,)), "attitude": ("<f8", (3,))},
+}
+# numeric fields where -1 means "none"; every other int is >= 0
+_MINUS_ONE = {"mean_collision_steps", "obs_seq", "command_age", "battery"}
 
 
 def encode(msg: Message) -> bytes:
@@ -420,31 +600,34 @@ def decode(payload: bytes | bytearray | memoryview, kind: str) -> Any:
     if body.get("kind") != kind:
         raise ProtocolError(f"expected a {kind} message, got kind {body.get('kind')!r}")
     cls = MESSAGES[kind]
+    arrays = _ARRAYS.get(kind, {})
     values: dict[str, Any] = {}
     for f in fields(cls):
         value = _field(body, f.name, kind)
-        if kind == "experience" and f.name in _EXPERIENCE_ARRAYS:
-            dtype, shape = _EXPERIENCE_ARRAYS[f.name]
+        lo = -1 if f.name in _MINUS_ONE else None
+        if f.name in arrays:
+            dtype, shape = arrays[f.name]
             values[f.name] = unpack_array(value, f.name, dtype, shape)
         elif f.type in ("int", int):
-            values[f.name] = _typed(value, f.name, int, 0)
-        elif f.type in ("float", float) and f.name == "mean_collision_steps":
-            values[f.name] = _typed(value, f.name, float, -1.0)
+            values[f.name] = _typed(value, f.name, int, 0 if lo is None else lo)
         elif f.type in ("float", float):
-            values[f.name] = _typed(value, f.name, float)
-        elif f.type in ("bytes", bytes):
-            values[f.name] = _typed(value, f.name, bytes)
+            values[f.name] = _typed(value, f.name, float, lo)
+        elif f.type == "dict":
+            values[f.name] = _counts(value, f.name)
         else:
-            values[f.name] = _typed(value, f.name, str)
-    for name in ("actor", "incarnation"):
+            values[f.name] = _typed(value, f.name, {"bytes": bytes, "bool": bool}.get(f.type, str))
+    for name in ("actor", "incarnation", "vehicle", "pilot"):
         if name in values:
             check_name(name, values[name])
     msg = cls(**values)
-    if isinstance(msg, Experience):
-        _check_experience(msg)
-    if isinstance(msg, Weights):
-        _check_safetensors(msg.tensors)
+    _CHECKS.get(kind, lambda m: None)(msg)
     return msg
+
+
+def _counts(value: Any, name: str) -> dict[str, int]:
+    if not isinstance(value, dict):
+        raise ProtocolError(f"{name}: expected a map of counts")
+    return {check_name(name, k): _typed(v, f"{name}.{k}", int, 0) for k, v in value.items()}
 
 
 def _check_experience(m: Experience) -> None:
@@ -471,6 +654,28 @@ def _check_experience(m: Experience) -> None:
         raise ProtocolError("experience: ids must be >= 0 and a predecessor's id smaller (or -1)")
 
 
+def _check_observation(m: Observation) -> None:
+    h, w = m.depth.shape
+    if h * w == 0 or h * w > MAX_FRAME_PIXELS:
+        raise ProtocolError(f"observation: a depth frame of {h}x{w} pixels")
+    if m.max_range <= 0 or np.any(m.depth < 0):
+        raise ProtocolError("observation: depth must be >= 0 and max_range > 0")
+
+
+def _check_command(m: Command) -> None:
+    if m.speed < 0:
+        raise ProtocolError("command: negative forward speed")
+
+
+def _check_control(m: Control) -> None:
+    if m.action not in CONTROL_ACTIONS:
+        raise ProtocolError(f"control: unknown action {m.action!r} (known: {', '.join(CONTROL_ACTIONS)})")
+
+
+def _check_weights(m: Weights) -> None:
+    _check_safetensors(m.tensors)
+
+
 def _check_safetensors(data: bytes) -> None:
     """The header of a safetensors blob parses and every tensor lies inside it."""
     if len(data) < 8:
@@ -492,3 +697,8 @@ def _check_safetensors(data: bytes) -> None:
             raise ProtocolError(f"weights: tensor {name!r} has no data offsets") from None
         if not (isinstance(start, int) and isinstance(end, int) and 0 <= start <= end <= body):
             raise ProtocolError(f"weights: tensor {name!r} lies outside the blob")
+
+
+_CHECKS: dict[str, Callable[[Any], None]] = {
+    "experience": _check_experience, "weights": _check_weights, "observation": _check_observation,
+    "command": _check_command, "control": _check_control}

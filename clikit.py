@@ -1,0 +1,43 @@
+"""What every navctl command shares: failing with a message, writing JSON
+reports, stopping on signals, and the bus options."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint(s) to connect to, e.g. tcp/HOST:7447")
+ZenohConfigOpt = typer.Option(None, "--zenoh-config", help="a Zenoh config file (auth, TLS, access control)")
+
+
+def fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg="red", err=True)
+    raise typer.Exit(2)
+
+
+def write_json(path: Optional[Path], obj: dict) -> None:
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(obj, indent=2) + "\n")
+        typer.echo(f"wrote {path}")
+
+
+def stop_on_signals():
+    """SIGINT/SIGTERM set the returned event: long commands finish what is in
+    flight, checkpoint and exit."""
+    import signal
+    import threading
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    return stop
+
+
+def default_connect(connect: list[str], zenoh_config: Optional[Path]) -> list[str]:
+    """Explicit endpoints, else the config file's, else the local learner's or
+    router's (tcp/127.0.0.1:7447)."""
+    return connect or ([] if zenoh_config else ["tcp/127.0.0.1:7447"])

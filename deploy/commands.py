@@ -1,0 +1,299 @@
+"""`navctl deploy ...`: the field-deployment commands (pilot, bridge,
+sim-vehicle, control, goal, fly, record, replay)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from navctl.clikit import ConnectOpt, ZenohConfigOpt, default_connect, fail, stop_on_signals, write_json
+
+deploy_app = typer.Typer(no_args_is_help=True, help="Fly a trained policy: pilot, MAVLink bridge, simulated "
+                                                    "vehicle, ground control, flight recorder.")
+VehicleOpt = typer.Option(..., "--vehicle", help="the vehicle's id on the bus")
+ListenOpt = typer.Option([], "--listen", help="Zenoh endpoint(s) to listen on as well")
+
+
+def _session(connect: list[str], listen: list[str], zenoh_config: Optional[Path]):
+    import zenoh
+
+    from navctl.common.bus import open_session
+
+    try:
+        return open_session("peer", listen, default_connect(connect, zenoh_config) if not listen else connect,
+                            zenoh_config)
+    except zenoh.ZError as e:
+        fail(f"cannot open the bus: {e}")
+
+
+def _xy(text: str, what: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        fail(f"{what} must be X,Y in metres, got {text!r}")
+    return x, y
+
+
+def _check_vehicle(vehicle: str) -> None:
+    from navctl.common import protocol as P
+
+    try:
+        P.check_name("vehicle", vehicle)
+    except P.ProtocolError as e:
+        fail(str(e))
+
+
+@deploy_app.command()
+def pilot(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
+                                               help="a run / checkpoint folder, or an exported .onnx file"),
+          vehicle: str = VehicleOpt, goal: Optional[str] = typer.Option(None, help="X,Y (m); else from the bus"),
+          runtime: str = typer.Option("torch", help="torch, or onnx (onnxruntime, no torch import)"),
+          env: str = typer.Option("A", "--env", help="the scene whose size normalises the goal distance"),
+          rate: float = typer.Option(10.0, help="commands per second"),
+          connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
+          zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+    """Fly the policy on the vehicle's observations; publish commands."""
+    from navctl.common.checkpoint import CheckpointError
+    from navctl.common.scenes import build_scene
+    from navctl.deploy.pilot import Pilot, PilotConfig, PilotCore, load_policy
+
+    _check_vehicle(vehicle)
+    try:
+        agent, cfg, version = load_policy(checkpoint_path, runtime)
+        scene = build_scene(env)
+    except (CheckpointError, ValueError) as e:
+        fail(str(e))
+    stop = stop_on_signals()
+    session = _session(connect, listen, zenoh_config)
+    core = PilotCore(agent, cfg, PilotConfig(rate_hz=rate, diagonal=scene.diagonal))
+    p = Pilot(session, vehicle, core, version, _xy(goal, "--goal") if goal else None, log=typer.echo)
+    typer.echo(f"pilot: {cfg.algo.name} v{version} ({runtime}) flying vehicle {vehicle!r}, {rate:g} commands/s")
+    p.run(stop)
+    typer.echo(f"pilot: stopped after {core.decisions} decisions, {p.sent} commands, "
+               f"{p.rejections.count} observations/goals refused")
+    p.close()
+    session.close()
+
+
+@deploy_app.command()
+def bridge(vehicle: str = VehicleOpt,
+           mavlink: str = typer.Option(..., help="udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT or a serial "
+                                                 "device (/dev/ttyACM0)"),
+           baud: int = typer.Option(57600, help="serial links only"),
+           autopilot: str = typer.Option("auto", help="px4, ardupilot, or auto (from its heartbeat)"),
+           deadman: float = typer.Option(0.5, help="s without a valid command before hold"),
+           failsafe_after: float = typer.Option(3.0, help="s of deadman/fence hold before the mode request"),
+           failsafe_mode: str = typer.Option("loiter", help="loiter or land"),
+           max_speed: float = typer.Option(1.0, help="m/s"),
+           max_yaw_rate: float = typer.Option(60.0, help="deg/s, at most 60"),
+           fence_radius: float = typer.Option(50.0, help="m from home (the first position fix)"),
+           fence_alt: float = typer.Option(10.0, help="m above home"),
+           setpoint_hz: float = typer.Option(20.0, help="setpoint stream rate (>= 10)"),
+           connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
+           zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+    """Pilot commands -> MAVLink setpoints, behind the deadman, clamps and
+    geofence; ground control -> arming and modes; MAVLink -> telemetry."""
+    from navctl.deploy import mavlink as M
+    from navctl.deploy.bridge import Bridge, BridgeConfig
+
+    _check_vehicle(vehicle)
+    cfg = BridgeConfig(deadman_s=deadman, failsafe_after_s=failsafe_after, failsafe_mode=failsafe_mode,
+                       setpoint_hz=setpoint_hz, max_yaw_rate_deg=max_yaw_rate, max_speed=max_speed,
+                       fence_radius=fence_radius, fence_max_alt=fence_alt, autopilot=autopilot)
+    try:
+        cfg.validate()
+        link = M.connect(mavlink, cfg.system, cfg.component, baud)
+    except (ValueError, OSError) as e:
+        fail(str(e))
+    stop = stop_on_signals()
+    session = _session(connect, listen, zenoh_config)
+    b = Bridge(session, vehicle, link, cfg, log=typer.echo)
+    typer.echo(f"bridge: vehicle {vehicle!r} <-> {mavlink}, deadman {deadman:g} s, setpoints {setpoint_hz:g} Hz")
+    b.run(stop)
+    typer.echo(f"bridge: stopped; {b.setpoints} setpoints sent, rejected {dict(b.rejects) or 'nothing'}")
+    b.close()
+    link.close()
+    session.close()
+
+
+@deploy_app.command("sim-vehicle")
+def sim_vehicle(env: str = typer.Option("B", "--env", help="scene: A, B, C or open"), vehicle: str = VehicleOpt,
+                mavlink: Optional[str] = typer.Option(None, help="be a MAVLink autopilot on this link "
+                                                                 "(e.g. udpin:127.0.0.1:14540); else obey the bus"),
+                autopilot: str = typer.Option("px4", help="px4 or ardupilot conventions"),
+                seed: int = typer.Option(0, help="start and goal as the env's episode of this seed"),
+                start: Optional[str] = typer.Option(None, help="X,Y (m) instead"),
+                yaw: Optional[float] = typer.Option(None, help="start heading (rad, ENU)"),
+                goal: Optional[str] = typer.Option(None, help="X,Y (m): for the outcome report"),
+                height: int = typer.Option(36), width: int = typer.Option(64),
+                obs_hz: float = typer.Option(10.0, help="observations per second"),
+                timeout: Optional[float] = typer.Option(None, help="s until the outcome is a timeout"),
+                connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
+                zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+    """A pybullet vehicle publishing observations like a real one; prints
+    JSON lines (start, outcome) on stdout."""
+    from navctl.common.env import UAVNavEnv
+    from navctl.deploy import mavlink as M
+    from navctl.deploy.sim_vehicle import BusInput, MavlinkAutopilot, SimVehicle
+
+    _check_vehicle(vehicle)
+    if autopilot not in M.DIALECTS:
+        fail(f"--autopilot must be px4 or ardupilot, got {autopilot!r}")
+    try:
+        scene = UAVNavEnv(env, height=height, width=width)
+        options = {k: v for k, v in (("start", start and _xy(start, "--start")), ("goal", goal and _xy(goal, "--goal")),
+                                     ("yaw", yaw)) if v is not None}
+        _, info = scene.reset(seed=seed, options=options)
+    except ValueError as e:
+        fail(str(e))
+    stop = stop_on_signals()
+    session = _session(connect, listen, zenoh_config)
+    source = (MavlinkAutopilot(M.connect(mavlink, 1, 1), M.DIALECTS[autopilot], log=typer.echo) if mavlink
+              else BusInput(session, vehicle, log=typer.echo))
+    sim = SimVehicle(session, vehicle, scene, info["position"], info["yaw"], info["goal"], obs_hz)
+    typer.echo(json.dumps({"event": "start", "env": scene.scene.key, "start": list(info["position"]),
+                           "yaw": info["yaw"], "goal": list(info["goal"]), "input": mavlink or "bus"}))
+
+    def outcome(s: SimVehicle, t: float) -> None:
+        typer.echo(json.dumps({"event": "outcome", "outcome": s.outcome, "time_s": round(t, 2),
+                               "path_m": round(s.path_m, 2), "position": [s.x, s.y]}))
+
+    sim.run(source, stop, timeout_s=timeout, on_outcome=outcome)
+    sim.close()
+    source.close()
+    session.close()
+
+
+@deploy_app.command()
+def control(action: str = typer.Argument(..., help="arm, disarm, offboard, hold, resume, land or kill"),
+            vehicle: str = VehicleOpt, connect: list[str] = ConnectOpt,
+            zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+    """Send one ground-control order to the vehicle's bridge."""
+    from navctl.common import protocol as P
+    from navctl.deploy.ground import Ground
+
+    _check_vehicle(vehicle)
+    if action not in P.CONTROL_ACTIONS:
+        fail(f"unknown action {action!r}; one of {', '.join(P.CONTROL_ACTIONS)}")
+    session = _session(connect, [], zenoh_config)
+    g = Ground(session, vehicle)
+    reached = g.wait_for_listener("control")
+    g.send(action)
+    if reached:
+        g.wait(lambda gr: gr.bridge is not None and f"control {action}" in gr.events, 2.0)
+    typer.echo(f"{action} -> {vehicle}: " + ("acknowledged by the bridge" if f"control {action}" in g.events
+                                             else "sent" if reached else "sent, but no bridge is listening"))
+    g.close()
+    session.close()
+    if f"control {action}" not in g.events:
+        raise typer.Exit(1)
+
+
+@deploy_app.command("goal")
+def goal_cmd(xy: str = typer.Argument(..., help="X,Y in metres (ENU, the vehicle's local frame)"),
+             vehicle: str = VehicleOpt, connect: list[str] = ConnectOpt,
+             zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+    """Give the pilot a new goal."""
+    from navctl.deploy.ground import Ground
+
+    _check_vehicle(vehicle)
+    x, y = _xy(xy, "the goal")
+    session = _session(connect, [], zenoh_config)
+    g = Ground(session, vehicle)
+    reached = g.wait_for_listener("goal")
+    g.goal(x, y)
+    typer.echo(f"goal ({x:g}, {y:g}) -> {vehicle}" + ("" if reached else " (no pilot is listening)"))
+    g.close()
+    session.close()
+
+
+@deploy_app.command()
+def fly(env: str = typer.Option("B", "--env"), checkpoint_path: Optional[Path] = typer.Option(
+            None, "--checkpoint", "-c", help="default: models/htaradrq-<env>-cpu (else models/htaradrq-A-cpu)"),
+        seed: int = typer.Option(0, help="the episode (start and goal) to fly"),
+        autopilot: str = typer.Option("px4", help="px4 or ardupilot conventions for the simulated autopilot"),
+        runtime: str = typer.Option("torch", help="torch, or onnx (pass the .onnx file as --checkpoint)"),
+        record: Optional[Path] = typer.Option(None, help="also record the flight to this MCAP file"),
+        verbose: bool = typer.Option(False, help="show every process's output"),
+        json_out: Optional[Path] = typer.Option(None, "--json", help="write the report here")) -> None:
+    """The whole chain on this machine: simulated sensors -> bus -> pilot ->
+    bus -> bridge -> MAVLink -> simulated autopilot; prints the outcome."""
+    from navctl.common.scenes import scene_spec
+    from navctl.deploy.fly import fly as run
+    from navctl.deploy.pilot import load_policy
+
+    try:
+        key = scene_spec(env).key
+    except ValueError as e:
+        fail(str(e))
+    if checkpoint_path is None:
+        models = Path(__file__).resolve().parent.parent / "models"
+        checkpoint_path = next((p for p in (models / f"htaradrq-{key}-cpu", models / "htaradrq-A-cpu") if p.exists()),
+                               None)
+        if checkpoint_path is None:
+            fail("no shipped model found: pass --checkpoint RUN_OR_CHECKPOINT")
+    try:
+        _, cfg, _ = load_policy(checkpoint_path, runtime)
+    except ValueError as e:
+        fail(str(e))
+    report = run(checkpoint_path, key, seed, autopilot, runtime, record, cfg.height, cfg.width, verbose, typer.echo)
+    typer.echo(f"outcome: {report.get('outcome')} after {report.get('time_s', '?')} s, {report.get('path_m', '?')} m "
+               f"flown; landed: {report.get('landed')}; {report.get('setpoints', 0)} setpoints, "
+               f"{report.get('rejected', 0)} commands refused; modes {' -> '.join(report.get('modes', []))}")
+    write_json(json_out, report)
+    if report.get("outcome") != "arrival":
+        raise typer.Exit(1)
+
+
+@deploy_app.command("record")
+def record_cmd(vehicle: str = VehicleOpt, out: Path = typer.Option(..., "--out", "-o", help="flight.mcap"),
+               seconds: Optional[float] = typer.Option(None, help="stop after this long (default: Ctrl-C)"),
+               connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+    """Record the vehicle's observations, commands, control, telemetry and
+    bridge events to MCAP (Foxglove opens it)."""
+    from navctl.deploy.recorder import Recorder
+
+    _check_vehicle(vehicle)
+    stop = stop_on_signals()
+    session = _session(connect, [], zenoh_config)
+    rec = Recorder(session, vehicle, out, typer.echo)
+    typer.echo(f"recording vehicle {vehicle!r} to {out}")
+    stop.wait(seconds)
+    counts = rec.close()
+    session.close()
+    typer.echo(f"wrote {out}: " + ", ".join(f"{n} {k}" for k, n in sorted(counts.items())))
+
+
+@deploy_app.command()
+def replay(flight: Path = typer.Argument(..., help="an MCAP file from `navctl deploy record`"),
+           checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c"),
+           runtime: str = typer.Option("torch"),
+           env: str = typer.Option("A", "--env", help="as the pilot's --env"),
+           json_out: Optional[Path] = typer.Option(None, "--json")) -> None:
+    """Re-run a pilot on the recorded observations and report where its
+    decisions differ from the recorded commands."""
+    from dataclasses import asdict
+
+    from navctl.common.checkpoint import CheckpointError
+    from navctl.common.scenes import build_scene
+    from navctl.deploy.pilot import PilotConfig, PilotCore, load_policy
+    from navctl.deploy.recorder import replay as run
+
+    try:
+        agent, cfg, _ = load_policy(checkpoint_path, runtime)
+        core = PilotCore(agent, cfg, PilotConfig(diagonal=build_scene(env).diagonal))
+        report = run(flight, core)
+    except (CheckpointError, ValueError, OSError) as e:
+        fail(str(e))
+    typer.echo(f"{report.decisions} recorded decisions, {report.compared} replayed "
+               f"({report.missing_observations} without their observation): {report.differing} differ, "
+               f"max yaw-rate difference {report.max_yaw_rate_diff_deg:.2e} deg/s")
+    for ex in report.examples[:5]:
+        typer.echo(f"  decision {ex['decision']} (obs {ex['obs_seq']}): recorded {ex['recorded']}, "
+                   f"replayed {ex['replayed']}")
+    write_json(json_out, {**asdict(report), "identical": report.identical})
+    if not report.identical:
+        raise typer.Exit(1)

@@ -1,0 +1,191 @@
+"""The flight recorder: every vehicle message on the bus into an MCAP file
+that Foxglove opens, and the offline replay of a pilot on what was recorded.
+
+Channels (JSON messages with JSON schemas, MCAP's well-known encodings):
+`/<vehicle>/depth` is a `foxglove.RawImage` (32FC1, metres) so the camera
+shows as an image; `/<vehicle>/observation` carries the rest of each
+observation (pose, range) and shares the depth frame's MCAP `sequence`
+(the observation's seq); `/<vehicle>/command`, `/control`, `/goal`,
+`/telemetry` and `/bridge` are the decoded messages; `/<vehicle>/rejected`
+records what failed to decode and why. Floats survive JSON exactly, so a
+replay sees the very numbers the pilot saw.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import threading
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from navctl.common import protocol as P
+
+RAW_IMAGE_SCHEMA = {
+    "type": "object", "title": "foxglove.RawImage",
+    "properties": {"timestamp": {"type": "object", "properties": {"sec": {"type": "integer"},
+                                                                  "nsec": {"type": "integer"}}},
+                   "frame_id": {"type": "string"}, "width": {"type": "integer"}, "height": {"type": "integer"},
+                   "encoding": {"type": "string"}, "step": {"type": "integer"},
+                   "data": {"type": "string", "contentEncoding": "base64"}}}
+_JSON_TYPES = {"int": "integer", "float": "number", "str": "string", "bool": "boolean", "dict": "object",
+               "np.ndarray": "array"}
+
+
+def _schema(cls: type, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    props = {f.name: {"type": _JSON_TYPES[str(f.type)]} for f in fields(cls) if f.name not in skip}
+    return {"type": "object", "title": f"navctl.{cls.__name__}", "properties": props}
+
+
+def _jsonable(msg: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    return {f.name: (v.tolist() if isinstance(v := getattr(msg, f.name), np.ndarray) else v)
+            for f in fields(msg) if f.name not in skip}
+
+
+def _ns(t: float) -> int:
+    return int(t * 1e9)
+
+
+class Recorder:
+    """Subscribes to one vehicle's keys and writes MCAP until `close`."""
+
+    TOPICS = ("observation", "command", "control", "goal", "telemetry", "bridge_state")
+
+    def __init__(self, session, vehicle: str, out: Path, log: Callable[[str], None] = print):
+        from mcap.writer import Writer
+
+        self.vehicle, self.log = vehicle, log
+        self.keys = P.VehicleKeys(vehicle)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(out, "wb")
+        self.writer = Writer(self._file)
+        self.writer.start(profile="", library="navctl")
+        self.lock = threading.Lock()
+        self.counts: dict[str, int] = {}
+        self.channels: dict[str, int] = {}
+        base = f"/{vehicle}"
+        topics = {"depth": (f"{base}/depth", RAW_IMAGE_SCHEMA),
+                  "observation": (f"{base}/observation", _schema(P.Observation, ("depth",))),
+                  "rejected": (f"{base}/rejected", {"type": "object", "title": "navctl.Rejected", "properties": {
+                      "kind": {"type": "string"}, "error": {"type": "string"}, "size": {"type": "integer"}}})}
+        for kind in self.TOPICS[1:]:
+            name = "bridge" if kind == "bridge_state" else kind
+            topics[kind] = (f"{base}/{name}", _schema(P.MESSAGES[kind]))
+        for kind, (topic, schema) in topics.items():
+            sid = self.writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+            self.channels[kind] = self.writer.register_channel(topic, "json", sid)
+        keys = self.keys.all()
+        self._subs = [session.declare_subscriber(keys[k], lambda s, k=k: self._on(k, s)) for k in self.TOPICS]
+
+    def _write(self, kind: str, doc: dict, log_ns: int, pub_ns: int, sequence: int = 0) -> None:
+        self.writer.add_message(self.channels[kind], log_ns, json.dumps(doc).encode(), pub_ns, sequence)
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+
+    def _on(self, kind: str, sample) -> None:
+        now = _ns(time.time())
+        payload = sample.payload.to_bytes()
+        try:
+            msg = P.decode(payload, kind)
+        except P.ProtocolError as e:
+            with self.lock:
+                self._write("rejected", {"kind": kind, "error": str(e), "size": len(payload)}, now, now)
+            return
+        stamp = _ns(msg.stamp)
+        with self.lock:
+            if kind == "observation":
+                h, w = msg.depth.shape
+                image = {"timestamp": {"sec": stamp // 10 ** 9, "nsec": stamp % 10 ** 9}, "frame_id": "camera",
+                         "width": w, "height": h, "encoding": "32FC1", "step": 4 * w,
+                         "data": base64.b64encode(msg.depth.astype("<f4").tobytes()).decode()}
+                self._write("depth", image, now, stamp, msg.seq)
+                self._write("observation", _jsonable(msg, ("depth",)), now, stamp, msg.seq)
+            else:
+                self._write(kind, _jsonable(msg), now, stamp, getattr(msg, "seq", 0) % 2 ** 32)
+
+    def close(self) -> dict[str, int]:
+        for s in self._subs:
+            s.undeclare()
+        with self.lock:
+            self.writer.finish()
+            self._file.close()
+        return dict(self.counts)
+
+
+# ---------------------------------------------------------------------------
+# reading back
+
+
+def read_flight(path: Path) -> dict[str, list]:
+    """Messages of a recorded flight by kind, as navctl messages (observations
+    rejoined with their depth frames); rejected ones as dicts."""
+    from mcap.reader import make_reader
+
+    docs: dict[str, list[tuple[int, dict]]] = {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            kind = channel.topic.rsplit("/", 1)[-1]
+            docs.setdefault(kind, []).append((message.sequence, json.loads(message.data)))
+    depth = {seq: doc for seq, doc in docs.get("depth", [])}
+    out: dict[str, list] = {"rejected": [d for _, d in docs.get("rejected", [])]}
+    for kind in Recorder.TOPICS:
+        name = "bridge" if kind == "bridge_state" else kind
+        cls = P.MESSAGES[kind]
+        arrays = {f.name for f in fields(cls) if str(f.type) == "np.ndarray"}
+        msgs = []
+        for seq, doc in docs.get(name, []):
+            if kind == "observation":
+                img = depth[seq]
+                doc["depth"] = np.frombuffer(base64.b64decode(img["data"]), "<f4").reshape(img["height"],
+                                                                                           img["width"])
+            for a in arrays - {"depth"}:
+                doc[a] = np.asarray(doc[a], "<f4" if a == "attention" else "<f8")
+            msgs.append(cls(**doc))
+        out[kind] = msgs
+    return out
+
+
+@dataclass
+class ReplayReport:
+    decisions: int = 0          # recorded policy decisions
+    compared: int = 0
+    missing_observations: int = 0
+    differing: int = 0          # decisions whose yaw rate or sub-policy differ
+    max_yaw_rate_diff_deg: float = 0.0
+    examples: list[dict] = field(default_factory=list)   # the first 20 that differ
+
+    @property
+    def identical(self) -> bool:
+        return self.compared == self.decisions and self.differing == 0
+
+
+def replay(path: Path, core, tolerance_deg: float = 1e-3) -> ReplayReport:
+    """Re-run `core` (a fresh PilotCore) on the observations each recorded
+    decision used, with the recorded goal and window restarts, and compare."""
+    flight = read_flight(path)
+    obs = {o.seq: o for o in flight["observation"]}
+    report = ReplayReport()
+    last = 0
+    for c in flight["command"]:
+        if c.hold or c.decision == last:
+            continue
+        last = c.decision
+        report.decisions += 1
+        o = obs.get(c.obs_seq)
+        if o is None:
+            report.missing_observations += 1
+            continue
+        v = core.decide(o, (float(c.goal[0]), float(c.goal[1])), fresh=c.fresh)
+        report.compared += 1
+        diff = abs(v.yaw_rate_deg - c.yaw_rate_deg)
+        report.max_yaw_rate_diff_deg = max(report.max_yaw_rate_diff_deg, diff)
+        if diff > tolerance_deg or v.sub_policy != c.sub_policy:
+            report.differing += 1
+            if len(report.examples) < 20:
+                report.examples.append({"decision": c.decision, "obs_seq": c.obs_seq,
+                                         "recorded": [c.yaw_rate_deg, c.sub_policy],
+                                         "replayed": [v.yaw_rate_deg, v.sub_policy]})
+    return report
