@@ -181,6 +181,11 @@ def access_control(run: str = "*", learners: tuple[str, ...] = ("learner",), act
     rules = [
         # what actors send in, and what they may receive
         rule("actor-publish", ["put"], ["ingress"], [experience, stats, evals]),
+        # a declared publisher sends only once it has heard of a matching
+        # subscriber: the router must pass subscriber declarations back to
+        # whoever publishes (else its puts are dropped at the source)
+        rule("actor-see-subscribers", ["declare_subscriber"], ["egress"], [experience, stats, evals]),
+        rule("actor-see-queryables", ["declare_queryable"], ["egress"], [weights]),
         rule("actor-tokens", ["liveliness_token"], ["ingress"], [alive_actor]),
         rule("actor-listen", ["declare_subscriber", "query"], ["ingress"], [weights, status]),
         rule("actor-receive", ["put", "reply"], ["egress"], [weights, status]),
@@ -188,6 +193,7 @@ def access_control(run: str = "*", learners: tuple[str, ...] = ("learner",), act
         rule("actor-see-learner", ["liveliness_token"], ["egress"], [alive_learner]),
         # what the learner sends in, and what it may receive
         rule("learner-publish", ["put", "reply"], ["ingress"], [weights, status]),
+        rule("learner-see-subscribers", ["declare_subscriber"], ["egress"], [weights, status]),
         rule("learner-serve", ["declare_queryable"], ["ingress"], [weights]),
         rule("learner-asked", ["query"], ["egress"], [weights]),
         rule("learner-tokens", ["liveliness_token"], ["ingress"], [alive_learner]),
@@ -204,7 +210,7 @@ def access_control(run: str = "*", learners: tuple[str, ...] = ("learner",), act
         rule("ground-control", ["put"], ["ingress"], [f"{VEHICLE_ROOT}/*/control", f"{VEHICLE_ROOT}/*/goal"]),
         rule("vehicle-report", ["put"], ["ingress"],
              [f"{VEHICLE_ROOT}/*/obs", f"{VEHICLE_ROOT}/*/telemetry", f"{VEHICLE_ROOT}/*/bridge"]),
-        rule("vehicle-side-listen", ["declare_subscriber"], ["ingress"], [vehicle_keys()]),
+        rule("vehicle-side-listen", ["declare_subscriber"], ["ingress", "egress"], [vehicle_keys()]),
         rule("vehicle-side-receive", ["put"], ["egress"], [vehicle_keys()]),
     ]
     subjects = [{"id": "actors", subject: list(actors)}, {"id": "learners", subject: list(learners)},

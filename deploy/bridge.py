@@ -330,5 +330,6 @@ class Bridge:
 def reason_of(kind: str, error: P.ProtocolError) -> str:
     """The reject counter a decoding error goes to."""
     text = str(error)
-    reason = "version" if "schema version" in text else "non-finite" if "non-finite" in text else "malformed"
+    reason = next((r for r, marker in (("version", "schema version"), ("non-finite", "non-finite"),
+                                       ("oversized", "more than the")) if marker in text), "malformed")
     return reason if kind == "command" else f"control-{reason}"

@@ -194,20 +194,22 @@ def control(action: str = typer.Argument(..., help="arm, disarm, offboard, hold,
 
 @deploy_app.command("goal")
 def goal_cmd(xy: str = typer.Argument(..., help="X,Y in metres (ENU, the vehicle's local frame)"),
-             vehicle: str = VehicleOpt, connect: list[str] = ConnectOpt,
-             zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
-    """Give the pilot a new goal."""
+             vehicle: str = VehicleOpt, timeout_s: float = typer.Option(10.0, "--timeout"),
+             connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+    """Give the pilot a new goal (re-sent until its commands carry it)."""
     from navctl.deploy.ground import Ground
 
     _check_vehicle(vehicle)
     x, y = _xy(xy, "the goal")
     session = _session(connect, [], zenoh_config)
     g = Ground(session, vehicle)
-    reached = g.wait_for_listener("goal")
-    g.goal(x, y)
-    typer.echo(f"goal ({x:g}, {y:g}) -> {vehicle}" + ("" if reached else " (no pilot is listening)"))
+    taken = g.goal(x, y, timeout_s)
+    typer.echo(f"goal ({x:g}, {y:g}) -> {vehicle}: " + ("the pilot steers for it" if taken
+                                                       else "no pilot confirmed it"))
     g.close()
     session.close()
+    if not taken:
+        raise typer.Exit(1)
 
 
 @deploy_app.command()

@@ -112,8 +112,8 @@ def fly(checkpoint: Path, env: str = "B", seed: int = 0, autopilot: str = "px4",
     try:
         if not ground.wait(lambda g: g.telemetry is not None and g.telemetry.autopilot != "unknown", 60):
             raise RuntimeError("the bridge never reported the autopilot's telemetry")
-        ground.wait_for_listener("goal")
-        ground.goal(*goal)
+        if not ground.goal(*goal, timeout_s=60):
+            raise RuntimeError("the pilot never took the goal")
         ground.send("arm")
         if not ground.wait(lambda g: g.telemetry.armed, 10):
             raise RuntimeError("the autopilot did not arm")

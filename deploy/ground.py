@@ -1,6 +1,6 @@
-"""The ground station's side of the bus: control orders and goals out,
-telemetry and bridge state in (used by `navctl deploy control`, `goal` and
-`fly`)."""
+"""The ground station's side of the bus: control orders and goals out;
+telemetry, bridge state and the pilot's commands in (used by `navctl deploy
+control`, `goal` and `fly`)."""
 
 from __future__ import annotations
 
@@ -19,13 +19,15 @@ class Ground:
         self.keys = P.VehicleKeys(vehicle)
         self.telemetry: P.Telemetry | None = None
         self.bridge: P.BridgeState | None = None
+        self.command: P.Command | None = None
         self.events: list[str] = []
         self.modes: list[str] = []
         self.changed = threading.Condition()
         self._pubs = {k: session.declare_publisher(key, **P.zenoh_qos(k))
                       for k, key in (("control", self.keys.control), ("goal", self.keys.goal))}
         self._subs = [session.declare_subscriber(self.keys.telemetry, lambda s: self._on(s, "telemetry")),
-                      session.declare_subscriber(self.keys.bridge, lambda s: self._on(s, "bridge_state"))]
+                      session.declare_subscriber(self.keys.bridge, lambda s: self._on(s, "bridge_state")),
+                      session.declare_subscriber(self.keys.command, lambda s: self._on(s, "command"))]
 
     def _on(self, sample, kind: str) -> None:
         try:
@@ -37,6 +39,8 @@ class Ground:
                 self.telemetry = msg
                 if not self.modes or self.modes[-1] != msg.mode:
                     self.modes.append(msg.mode)
+            elif kind == "command":
+                self.command = msg
             else:
                 self.bridge = msg
                 if msg.event:
@@ -58,9 +62,17 @@ class Ground:
         P.decode(P.encode(msg), "control")  # an unknown action fails here, not at the bridge
         self._pubs["control"].put(P.encode(msg))
 
-    def goal(self, x: float, y: float, seq: int | None = None) -> None:
-        msg = P.Goal(self.vehicle, time.time_ns() if seq is None else seq, time.time(), float(x), float(y))
-        self._pubs["goal"].put(P.encode(msg))
+    def goal(self, x: float, y: float, timeout_s: float = 10.0) -> bool:
+        """Send a goal until the pilot's commands carry it (a one-shot put
+        could reach nobody if the pilot is still joining); True if confirmed."""
+        deadline = time.time() + timeout_s
+        while True:
+            self._pubs["goal"].put(P.encode(P.Goal(self.vehicle, time.time_ns(), time.time(), float(x), float(y))))
+            if self.wait(lambda g: g.command is not None and bool(np.allclose(g.command.goal, (x, y))),
+                         min(1.0, max(0.0, deadline - time.time()))):
+                return True
+            if time.time() >= deadline:
+                return False
 
     def wait(self, test: Callable[["Ground"], bool], timeout_s: float) -> bool:
         """Block until `test(self)` holds (checked at every report) or the timeout."""

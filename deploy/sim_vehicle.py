@@ -85,7 +85,7 @@ class MavlinkAutopilot:
                  log: Callable[[str], None] = print):
         self.link, self.dialect, self.loss_s, self.failsafe_after_s, self.log = link, dialect, loss_s, \
             failsafe_after_s, log
-        self.armed, self.mode = False, "LOITER"
+        self.armed, self.mode, self.mode_since = False, "LOITER", time.time()
         self.target = Setpoint()
         self.target_time = -math.inf
         self.ignored = 0            # setpoints with another frame or type mask
@@ -100,10 +100,10 @@ class MavlinkAutopilot:
     def _ack(self, command: int, ok: bool) -> None:
         self.link.mav.command_ack_send(command, M.mav.MAV_RESULT_ACCEPTED if ok else M.mav.MAV_RESULT_DENIED)
 
-    def _set_mode(self, mode: str, why: str) -> None:
+    def _set_mode(self, mode: str, why: str, now: float) -> None:
         if mode != self.mode:
             self.log(f"autopilot: mode {self.mode} -> {mode} ({why})")
-            self.mode = mode
+            self.mode, self.mode_since = mode, now
 
     def _poll(self, now: float, on_ground: bool) -> None:
         while (m := self.link.recv_match(blocking=False)) is not None:
@@ -128,7 +128,7 @@ class MavlinkAutopilot:
                 ok = mode is not None and not (mode == self.offboard and self.dialect.name == "px4"
                                                and now - self.target_time > self.loss_s)
                 if ok:
-                    self._set_mode(mode, "requested")
+                    self._set_mode(mode, "requested", now)
                 self._ack(m.command, ok)
 
     def setpoint(self, now: float, on_ground: bool) -> Setpoint:
@@ -140,9 +140,9 @@ class MavlinkAutopilot:
             return Setpoint(climb=-LAND_SPEED)
         if self.mode != self.offboard:
             return Setpoint()       # LOITER and the rest: hold position
-        lost = now - self.target_time
+        lost = now - max(self.target_time, self.mode_since)  # setpoints lost since entering the mode
         if lost > self.loss_s + self.failsafe_after_s:
-            self._set_mode(self.dialect.modes["loiter"], "offboard setpoints lost")
+            self._set_mode(self.dialect.modes["loiter"], "offboard setpoints lost", now)
         if lost > self.loss_s:
             return Setpoint()
         return self.target

@@ -155,3 +155,95 @@ def test_mutated_bytes_never_escape_as_anything_but_protocol_errors():
         except P.ProtocolError:
             outcomes["rejected"] += 1
     assert outcomes["rejected"] > 5_000 and sum(outcomes.values()) == 10_000
+
+
+# -- field deployment messages ------------------------------------------------
+
+
+def observation(seq=4) -> P.Observation:
+    depth = np.linspace(0.0, 10.0, 36 * 64, dtype=np.float32).reshape(36, 64)
+    return P.Observation("uav-1", seq, 1.7e9, depth, 10.0, np.array([1.0, -2.0, 1.5]), 0.25)
+
+
+def command(seq=7) -> P.Command:
+    return P.Command("uav-1", "p1", seq, 1.7e9, -30.5, 1.0, False, "", 60023, 2,
+                     np.array([0.1, 0.2, 0.3, 0.4], np.float32), 11, 5, False, np.array([3.0, -4.0]))
+
+
+def vehicle_messages() -> list:
+    return [observation(), command(), P.Control("uav-1", 123, 1.7e9, "arm"), P.Goal("uav-1", 1, 1.7e9, 2.5, -3.0),
+            P.Telemetry("uav-1", 1.7e9, np.zeros(3), np.ones(3), np.array([0.0, 0.1, -3.0]), "OFFBOARD", True, 0.9,
+                        "px4"),
+            P.BridgeState("uav-1", 1.7e9, "active", "control resume", 0.05, 100, 3, {"stale": 2, "replay": 1}, "")]
+
+
+def _same(a, b) -> bool:
+    from dataclasses import fields as dc_fields
+
+    return all(np.array_equal(getattr(a, f.name), getattr(b, f.name)) if isinstance(getattr(a, f.name), np.ndarray)
+               else getattr(a, f.name) == getattr(b, f.name) for f in dc_fields(a))
+
+
+def test_vehicle_messages_round_trip_and_keys():
+    for msg in vehicle_messages():
+        back = P.decode(P.encode(msg), msg.kind)
+        assert type(back) is type(msg) and _same(back, msg), msg.kind
+    k = P.VehicleKeys("uav-1")
+    assert k.command == "navctl-vehicle/uav-1/cmd" and k.control == "navctl-vehicle/uav-1/control"
+    assert set(k.all()) == {"observation", "command", "control", "goal", "telemetry", "bridge_state"}
+    assert P.QOS["command"].priority == "REAL_TIME" and P.QOS["command"].express
+    assert P.QOS["control"].priority == "REAL_TIME"
+    with pytest.raises(P.ProtocolError):
+        P.VehicleKeys("uav/1")
+
+
+def vehicle_bad_payloads() -> list[tuple[str, bytes, str, str]]:
+    cases = []
+
+    def variant(label, msg, match, **changes):
+        cases.append((label, _pack({**_body(msg), **changes}), msg.kind, match))
+
+    nan_depth = observation().depth.copy()
+    nan_depth[3, 3] = np.inf
+    variant("obs inf depth", observation(), "depth: non-finite", depth=P.pack_array(nan_depth))
+    variant("obs negative depth", observation(), "depth must be >= 0",
+            depth=P.pack_array(-observation().depth))
+    variant("obs empty frame", observation(), "0x64", depth=P.pack_array(np.zeros((0, 64), np.float32)))
+    variant("obs huge frame", observation(), "pixels",
+            depth=P.pack_array(np.zeros((1025, 1025), np.float32)))
+    variant("obs nan yaw", observation(), "yaw: non-finite", yaw=float("nan"))
+    variant("obs 2d position", observation(), "shape (2,)", position=P.pack_array(np.zeros(2)))
+    variant("cmd nan yaw rate", command(), "yaw_rate_deg: non-finite", yaw_rate_deg=float("nan"))
+    variant("cmd inf speed", command(), "speed: non-finite", speed=float("inf"))
+    variant("cmd negative speed", command(), "negative forward speed", speed=-1.0)
+    variant("cmd version 2", command(), "schema version 2", v=2)
+    variant("cmd hold as int", command(), "hold: expected bool", hold=1)
+    variant("cmd bad pilot id", command(), "must be 1-64", pilot="p/1")
+    variant("cmd obs_seq below -1", command(), "below -1", obs_seq=-2)
+    variant("control unknown action", P.Control("uav-1", 1, 1.0, "arm"), "unknown action", action="selfdestruct")
+    cases.append(("control as command", P.encode(P.Control("uav-1", 1, 1.0, "arm")), "command", "expected a command"))
+    variant("bridge bad count", vehicle_messages()[-1], "expected int", rejects={"stale": "x"})
+    cases.append(("huge command", b"\x00" * (P.MAX_MESSAGE_BYTES + 1), "command", "more than"))
+    return cases
+
+
+@pytest.mark.parametrize("label,payload,kind,match", vehicle_bad_payloads(), ids=[c[0] for c in vehicle_bad_payloads()])
+def test_bad_vehicle_messages_are_rejected_with_a_reason(label, payload, kind, match):
+    with pytest.raises(P.ProtocolError, match=re.escape(match)):
+        P.decode(payload, kind)
+
+
+def test_mutated_vehicle_messages_raise_only_protocol_errors():
+    rng = np.random.default_rng(1)
+    originals = [(P.encode(m), m.kind) for m in vehicle_messages()]
+    rejected = 0
+    for i in range(6_000):
+        raw, kind = originals[i % len(originals)]
+        raw = bytearray(raw)
+        for _ in range(int(rng.integers(1, 4))):
+            raw[int(rng.integers(len(raw)))] = int(rng.integers(256))
+        try:
+            P.decode(bytes(raw), kind)
+        except P.ProtocolError:
+            rejected += 1
+    assert rejected > 1_000

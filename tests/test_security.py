@@ -15,17 +15,23 @@ from navctl.common import protocol as P
 from navctl.common.bus import free_tcp_endpoint, open_session, secure_config
 from test_cli import NAVCTL
 
-USERS = {"learner": "l-secret", "actor": "a-secret", "pilot": "p-secret"}
+USERS = {"learner": "l-secret", "actor": "a-secret", "pilot": "p-secret", "ground": "g-secret",
+         "vehicle": "v-secret"}
 
 
 def client(tmp_path, endpoint: str, user: str | None, password: str | None = None) -> zenoh.Session:
-    role = {"learner": "learner", "actor": "actor", "pilot": "vehicle"}.get(user or "", "actor")
+    return open_session("client", connect=[endpoint], config_file=client_file(tmp_path, endpoint, user, password))
+
+
+def client_file(tmp_path, endpoint: str, user: str | None, password: str | None = None):
+    """A client config file for a user (None: without credentials)."""
+    role = user if user in ("learner", "actor", "pilot", "ground", "vehicle") else "actor"
     cfg = secure_config(role, "usrpwd", endpoints=[endpoint], user=user or "", password=password or "")
     if user is None:
         del cfg["transport"]
     path = tmp_path / f"{user}-{time.monotonic_ns()}.json5"
     path.write_text(json.dumps(cfg))
-    return open_session("client", connect=[endpoint], config_file=path)
+    return path
 
 
 def collect(session: zenoh.Session, key: str) -> list[bytes]:
@@ -56,14 +62,20 @@ def test_acl_lets_each_role_do_its_part_only(tmp_path, router):
     other_actor = client(tmp_path, router, "actor", USERS["actor"])  # a session sees its own puts: use another
     pilot = client(tmp_path, router, "pilot", USERS["pilot"])
     vehicle = client(tmp_path, router, "pilot", USERS["pilot"])
+    # publishers declared (with navctl's QoS) before anyone subscribes, as
+    # processes do in any order: they must still hear of the subscribers
+    exp_pub = actor.declare_publisher(keys.experience("a-0"), **P.zenoh_qos("experience"))
+    forged_pub = actor.declare_publisher(keys.weights)
+    weights_pub = learner.declare_publisher(keys.weights, **P.zenoh_qos("weights"))
+    time.sleep(0.5)
     learner_exp, learner_weights = collect(learner, keys.experience_all), collect(learner, keys.weights)
     actor_weights = collect(other_actor, keys.weights)
     vehicle_cmds = collect(vehicle, f"{P.VEHICLE_ROOT}/v1/cmd")
     actor_cmds = collect(other_actor, f"{P.VEHICLE_ROOT}/v1/cmd")
     time.sleep(1.0)
-    actor.put(keys.experience("a-0"), b"exp")           # allowed
-    actor.put(keys.weights, b"forged weights")          # only the learner publishes weights
-    learner.put(keys.weights, b"real weights")          # allowed
+    exp_pub.put(b"exp")                                 # allowed
+    forged_pub.put(b"forged weights")                   # only the learner publishes weights
+    weights_pub.put(b"real weights")                    # allowed
     for s in (actor, learner):                          # vehicle keys are closed to both
         s.put(f"{P.VEHICLE_ROOT}/v1/cmd", b"forged command")
     pilot.put(f"{P.VEHICLE_ROOT}/v1/cmd", b"pilot command")  # the vehicle side may
@@ -156,3 +168,58 @@ def test_mtls_router_admits_certified_roles_only(tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=20)
+
+
+def test_only_the_authenticated_pilot_commands_the_bridge(tmp_path, router):
+    """A bridge (as user `vehicle`) on the secured bus, its MAVLink output
+    watched: commands from anyone but the pilot never reach it, control from
+    anyone but the ground station neither."""
+    from test_deploy import VEHICLE, Autopilot, cmd, ctl
+
+    ap = Autopilot()
+    bridge = subprocess.Popen([NAVCTL, "deploy", "bridge", "--vehicle", VEHICLE, "--mavlink",
+                               f"udpout:127.0.0.1:{ap.port}", "--zenoh-config",
+                               str(client_file(tmp_path, router, "vehicle", USERS["vehicle"]))],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    keys = P.VehicleKeys(VEHICLE)
+    sessions = {u: client(tmp_path, router, u, USERS[u]) for u in ("pilot", "ground", "actor", "learner")}
+    stranger = open_session("peer", connect=[router])   # no credentials: never let in
+    try:
+        assert ap.messages("HEARTBEAT", 60), "the bridge never started"
+        ap.heartbeat()
+        bridge_states = collect(sessions["ground"], keys.bridge)
+        deadline = time.time() + 20
+        while not bridge_states and time.time() < deadline:
+            time.sleep(0.05)
+        assert bridge_states, "the ground station hears the bridge"
+        sessions["actor"].put(keys.control, ctl("resume", time.time()))     # not the ground station
+        time.sleep(0.5)
+        seq = 0
+        for _ in range(20):   # 2 s of forged commands from every side but the pilot
+            for s in (sessions["ground"], sessions["actor"], sessions["learner"], stranger):
+                s.put(keys.command, cmd(seq, time.time(), speed=1.0))
+                seq += 1
+            time.sleep(0.1)
+        sessions["ground"].put(keys.control, ctl("resume", time.time()))    # now the bridge is active...
+        for _ in range(10):                                                # ...but still no pilot
+            for s in (sessions["ground"], sessions["actor"], sessions["learner"], stranger):
+                s.put(keys.command, cmd(seq, time.time(), speed=1.0))
+                seq += 1
+            time.sleep(0.1)
+        moving = [m for m in ap.messages("SET_POSITION_TARGET_LOCAL_NED", 0.5, 1000) if m.vx != 0.0]
+        assert moving == [], "a command from someone other than the pilot reached MAVLink"
+        last = P.decode(bridge_states[-1], "bridge_state")
+        assert last.command_age == -1.0 and last.rejected == 0, "forged commands must not even reach the bridge"
+        sessions["ground"].put(keys.control, ctl("resume", time.time()))
+        for _ in range(20):   # the pilot's commands do get through
+            sessions["pilot"].put(keys.command, cmd(seq, time.time(), speed=0.7))
+            seq += 1
+            time.sleep(0.05)
+        moving = [m for m in ap.messages("SET_POSITION_TARGET_LOCAL_NED", 1.0, 1000) if m.vx != 0.0]
+        assert moving and moving[-1].vx == pytest.approx(0.7)
+    finally:
+        bridge.terminate()
+        bridge.wait(20)
+        for s in (*sessions.values(), stranger):
+            s.close()
+        ap.close()
