@@ -521,6 +521,22 @@ def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Opti
     _write_json(json_out, report)
 
 
+@bench_app.command("deploy")
+def bench_deploy(samples: int = typer.Option(40, min=5, help="decisions timed per network and runtime"),
+                 json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
+    """Observation -> command -> MAVLink latency on loopback (p50, p99), cpu
+    and paper networks, torch and onnxruntime pilots; and inference per step."""
+    from navctl.deploy.bench import bench_deploy as run
+    from navctl.deploy.bench import summary
+
+    report = run(samples, log=typer.echo)
+    for r in report["results"]:
+        typer.echo(summary(r))
+    typer.echo(f"goal: p99 observation -> MAVLink below one control period ({report['control_period_ms']:.0f} ms): "
+               f"{'met' if report['goal_met'] else 'NOT met'}")
+    _write_json(json_out, report)
+
+
 @plot_app.command("curves")
 def plot_curves(runs: list[Path] = typer.Argument(..., help="run folders (their metrics.jsonl)"),
                 out: Path = typer.Option(Path("curves.png"), "--out", "-o"),

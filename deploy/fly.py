@@ -59,14 +59,14 @@ class Process:
             log(f"[{self.name}] {line}")
 
     def record(self, event: str, timeout_s: float) -> dict | None:
+        """The latest JSON line with this event, waiting for one up to the timeout."""
         deadline = time.time() + timeout_s
-        while time.time() < deadline and self.proc.poll() is None:
+        while True:
             found = [r for r in self.records if r.get("event") == event]
-            if found:
-                return found[-1]
+            if found or time.time() >= deadline or self.proc.poll() is not None:
+                return found[-1] if found else None
             self.new_record.wait(0.1)
             self.new_record.clear()
-        return next((r for r in self.records if r.get("event") == event), None)
 
     def stop(self) -> int:
         if self.proc.poll() is None:

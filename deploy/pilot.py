@@ -160,8 +160,9 @@ class Pilot:
             obs = P.decode(sample.payload.to_bytes(), "observation")
             if obs.vehicle != self.vehicle:
                 raise P.ProtocolError(f"observation of vehicle {obs.vehicle!r}")
-            if self.latest is not None and obs.seq <= self.latest.seq:
-                raise P.ProtocolError(f"observation {obs.seq} is not newer than {self.latest.seq}")
+            # ordered by stamp, not seq: a restarted sensor counts from 0 again
+            if self.latest is not None and obs.stamp <= self.latest.stamp:
+                raise P.ProtocolError(f"observation {obs.seq} is not newer than observation {self.latest.seq}")
         except P.ProtocolError as e:
             self.rejections.add(e)
             with self.wake:

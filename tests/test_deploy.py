@@ -337,8 +337,8 @@ def test_pilot_flies_as_in_evaluation_and_holds_on_bad_observations(session, fre
 
     clock = [time.time()]  # the pilot's clock, stepped by the test: 0.5 s per observation
 
-    def feed(payload: bytes) -> P.Command:
-        clock[0] += 0.5
+    def feed(payload: bytes, advance: float = 0.5) -> P.Command:
+        clock[0] += advance
         session.put(keys.obs, payload)
         time.sleep(0.05)
         n = len(got)
@@ -368,7 +368,8 @@ def test_pilot_flies_as_in_evaluation_and_holds_on_bad_observations(session, fre
         assert c.sub_policy == d.sub_policy and c.attention.shape == (4,)
         assert c.policy_version == 7 and c.obs_seq == k + 1
     # stale, malformed and non-finite observations: hold, never a guess
-    assert feed(obs_msg(20, now() - 2.0)).reason == "stale-observation"
+    stamp = clock[0] + 0.1                            # newer than the last, but late: 2 s on the pilot's clock
+    assert feed(obs_msg(20, stamp), advance=2.0).reason == "stale-observation"
     assert feed(b"\x00not an observation").reason == "bad-observation"
     nan = np.full((36, 64), 5.0, np.float32)
     nan[0, 0] = np.nan
@@ -377,15 +378,17 @@ def test_pilot_flies_as_in_evaluation_and_holds_on_bad_observations(session, fre
     # back to good frames: the window restarts
     back = feed(obs_msg(22, now()))
     assert not back.hold and back.fresh
+    assert not feed(obs_msg(0, now())).hold            # a restarted sensor counts from 0: still newer
+    assert feed(obs_msg(30, clock[0] - 1.0), advance=0.2).reason == "bad-observation"  # an old one replayed
     assert feed(obs_msg(23, now(), position=(29.5, 5.0))).reason == "arrived"
-    assert pilot.rejections.count == 2
+    assert pilot.rejections.count == 3
     seqs = [c.seq for c in got]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     pilot.close()
 
 
-def test_master_switches_sub_policy_only_every_n_decisions(fresh_checkpoint):
-    agent, cfg, _ = load_policy(fresh_checkpoint)
+def test_master_switches_sub_policy_only_every_n_decisions():
+    agent, cfg, _ = load_policy(MODEL)  # a trained master: it does use its sub-policies
     core = PilotCore(agent, cfg, PilotConfig())
     rng = np.random.default_rng(1)
     picks = []
@@ -546,9 +549,10 @@ def test_killing_the_pilot_holds_within_the_deadman_then_requests_loiter(fresh_c
                 if hold_at is None and m.vx == 0.0 and m.yaw_rate == 0.0:
                     hold_at = time.time()
         assert hold_at is not None
-        # the deadman (0.5 s) counts from the last command, sent <= 0.1 s before the kill
+        # the deadman (0.5 s) counts from the last command (<= 0.1 s before the
+        # kill); the exact bound is test_deadman_...; here a margin for a busy machine
         print(f"hold setpoints {hold_at - killed:.3f} s after SIGKILL")
-        assert hold_at - killed < 0.5 + 0.25
+        assert 0.3 < hold_at - killed < 1.0
         assert len(stream) >= 10, "setpoints must keep streaming at >= 10 Hz without commands"
         asked = [m for m in ap.messages("COMMAND_LONG", 3.0, 5) if m.command == M.mav.MAV_CMD_DO_SET_MODE]
         assert asked and (asked[0].param2, asked[0].param3) == (5.0, 0.0), "ArduPilot LOITER is mode 5"
@@ -561,3 +565,31 @@ def test_killing_the_pilot_holds_within_the_deadman_then_requests_loiter(fresh_c
         ap.close()
         session.close()
     assert bridge.returncode == 0
+
+
+def test_sim_vehicle_obeys_an_onnx_pilot_straight_from_the_bus(tmp_path):
+    """No bridge: the simulated vehicle takes the pilot's commands from the bus;
+    the pilot runs the exported ONNX policy and takes its goal from the bus."""
+    onnx = tmp_path / "policy.onnx"
+    subprocess.run([NAVCTL, "export", "-c", str(MODEL), "--onnx", str(onnx)], check=True, capture_output=True,
+                   timeout=120)
+    endpoint = free_tcp_endpoint()
+    session = open_session("peer", listen=[endpoint])
+    bus = ["--vehicle", VEHICLE, "--connect", endpoint]
+    sim = _deploy("sim-vehicle", "--env", "open", *bus, "--seed", "2", "--timeout", "60")
+    pilot = _deploy("pilot", "-c", str(onnx), "--runtime", "onnx", "--env", "open", *bus)
+    from navctl.deploy.ground import Ground
+
+    ground = Ground(session, VEHICLE)
+    try:
+        records = (json.loads(line) for line in sim.stdout if line.startswith("{"))  # its JSON lines
+        start = next(records)
+        assert start["event"] == "start" and start["input"] == "bus"
+        assert ground.goal(*start["goal"], timeout_s=60), "the pilot never took the goal"
+        outcome = next(records)
+        assert outcome["outcome"] == "arrival", outcome
+        assert ground.command.policy_version == 60023 and ground.command.attention.shape == (4,)
+    finally:
+        _stop(pilot, sim)
+        ground.close()
+        session.close()
