@@ -532,7 +532,9 @@ def test_killing_the_pilot_holds_within_the_deadman_then_requests_loiter(fresh_c
             ap.heartbeat()
         assert ground.wait_for_listener("control", 30)
         assert ground.wait(lambda g: g.bridge is not None and g.bridge.command_age >= 0, 60), "no pilot commands"
-        ground.send("resume")
+        resume = subprocess.run([NAVCTL, "deploy", "control", "resume", "--vehicle", VEHICLE, "--connect", endpoint],
+                                capture_output=True, text=True, timeout=60)
+        assert resume.returncode == 0 and "acknowledged by the bridge" in resume.stdout, resume.stdout
         flying = None
         deadline = time.time() + 20
         while flying is None and time.time() < deadline:
@@ -585,11 +587,31 @@ def test_sim_vehicle_obeys_an_onnx_pilot_straight_from_the_bus(tmp_path):
         records = (json.loads(line) for line in sim.stdout if line.startswith("{"))  # its JSON lines
         start = next(records)
         assert start["event"] == "start" and start["input"] == "bus"
-        assert ground.goal(*start["goal"], timeout_s=60), "the pilot never took the goal"
+        goal = subprocess.run([NAVCTL, "deploy", "goal", f"{start['goal'][0]},{start['goal'][1]}", "--vehicle",
+                               VEHICLE, "--connect", endpoint, "--timeout", "60"], capture_output=True, text=True,
+                              timeout=90)
+        assert goal.returncode == 0 and "the pilot steers for it" in goal.stdout, goal.stdout + goal.stderr
         outcome = next(records)
         assert outcome["outcome"] == "arrival", outcome
+        assert ground.wait(lambda g: g.command is not None, 5)
         assert ground.command.policy_version == 60023 and ground.command.attention.shape == (4,)
     finally:
         _stop(pilot, sim)
         ground.close()
         session.close()
+
+
+def test_deploy_commands_refuse_bad_arguments(tmp_path):
+    for args, words in ((["control", "selfdestruct", "--vehicle", "v"], "unknown action"),
+                        (["control", "arm", "--vehicle", "a/b"], "must be 1-64"),
+                        (["goal", "1;2", "--vehicle", "v"], "X,Y"),
+                        (["pilot", "-c", str(tmp_path), "--vehicle", "v"], "no checkpoint"),
+                        (["pilot", "-c", str(tmp_path / "x.onnx"), "--runtime", "onnx", "--vehicle", "v"],
+                         "not a navctl ONNX policy"),
+                        (["bridge", "--vehicle", "v", "--mavlink", "udpout:127.0.0.1:1", "--failsafe-mode", "rtl"],
+                         "loiter or land"),
+                        (["bridge", "--vehicle", "v", "--mavlink", "udpout:127.0.0.1:1", "--max-yaw-rate", "90"],
+                         "(0, 60]"),
+                        (["sim-vehicle", "--env", "Z", "--vehicle", "v"], "unknown scene")):
+        out = subprocess.run([NAVCTL, "deploy", *args], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and words in out.stderr, (args, out.stderr)
