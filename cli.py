@@ -28,6 +28,8 @@ app.add_typer(env_app, name="env")
 app.add_typer(bench_app, name="bench")
 app.add_typer(plot_app, name="plot")
 app.add_typer(deploy_app, name="deploy")
+experiment_app = typer.Typer(no_args_is_help=True, help="The paper's experiments on A, B, C: one resumable protocol.")
+app.add_typer(experiment_app, name="experiment")
 
 EnvOpt = typer.Option("A", "--env", "-e", help="scene: A, B, C, open (or its name / gymnasium id)")
 SeedOpt = typer.Option(0, "--seed", help="seed of the first episode (episode k uses seed+k)")
@@ -689,6 +691,59 @@ def zenoh_config_cmd(role: str = typer.Option(..., help="router, learner, actor 
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
         typer.echo(f"wrote {out}")
+
+
+ExpRootOpt = typer.Option(Path("runs/paper"), "--root", help="one folder per run under here")
+BudgetOpt = typer.Option(100_000, "--budget", min=1, help="env steps every run gets (the paper: 100,000)")
+
+
+def _selected(only: Optional[str], group: Optional[str]):
+    from navctl.experiment import protocol
+
+    runs = protocol()
+    if only:
+        names = set(only.split(","))
+        unknown = names - {r.name for r in runs}
+        if unknown:
+            _fail(f"not in the protocol: {', '.join(sorted(unknown))} (see `navctl experiment plan`)")
+        runs = [r for r in runs if r.name in names]
+    if group:
+        runs = [r for r in runs if r.group == group]
+    return runs
+
+
+@experiment_app.command("plan")
+def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt,
+                    as_json: bool = typer.Option(False, "--json")) -> None:
+    """Every run of the protocol, with how far it has got."""
+    from navctl.experiment import progress
+
+    rows = [progress(root, r) for r in _selected(None, None)]
+    if as_json:
+        typer.echo(json.dumps({"root": str(root), "budget": budget, "runs": rows}, indent=2))
+        return
+    typer.echo(f"{'run':<40}{'group':<10}{'trains on':<10}{'steps':>9}  tests")
+    for r in rows:
+        tests = ", ".join(r["tests_done"]) or "-"
+        typer.echo(f"{r['name']:<40}{r['group']:<10}{r['env']:<10}{r['steps']:>9}  {tests}")
+    done = sum(r["complete"] and r["steps"] >= budget for r in rows)
+    typer.echo(f"{done}/{len(rows)} runs complete at a budget of {budget:,} env steps ({root})")
+
+
+@experiment_app.command("run")
+def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
+                   only: Optional[str] = typer.Option(None, help="comma list of run names"),
+                   group: Optional[str] = typer.Option(None, help="main, ablation or joint"),
+                   actors: int = typer.Option(2, "--actors", min=1),
+                   episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene")
+                   ) -> None:
+    """Train (or resume) each selected run to the budget and write its final
+    tests; Ctrl-C stops with a checkpoint, run again to continue."""
+    from navctl.experiment import run_one
+
+    for spec in _selected(only, group):
+        if not run_one(root, spec, budget, actors, episodes, typer.echo):
+            raise typer.Exit(1)
 
 
 @app.command()

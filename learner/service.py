@@ -297,7 +297,7 @@ class Learner:
                 if c.env_steps >= self.cfg.total_steps:  # done, once an evaluator (if any) had its last say
                     budget_end = budget_end or time.monotonic()
                     evaluator = opts.expect_evaluator or any(s.role == "eval" for s in self.actor_stats.values())
-                    if (not evaluator or last_eval >= final_eval
+                    if (not evaluator or final_eval == 0 or last_eval >= final_eval  # 0: none was due
                             or time.monotonic() - budget_end > opts.final_eval_wait_s):
                         break
                 time.sleep(opts.status_every_s)

@@ -1,0 +1,44 @@
+"""The paper's experiment protocol: what it contains, and one tiny run
+trained, resumed and tested through `navctl experiment`."""
+
+from __future__ import annotations
+
+import json
+
+from navctl.experiment import TABLE_III, protocol
+from test_cli import navctl
+
+
+def test_the_protocol_holds_the_papers_runs():
+    runs = {r.name: r for r in protocol()}
+    assert len(runs) == len(protocol()), "run names are unique"
+    for algo in ("sac", "drq", "adrq", "taradrq", "htaradrq"):
+        for env in "ABC":
+            assert f"{algo}-{env}-s0" in runs
+    assert {"htaradrq-A-s1", "htaradrq-A-s2", "drq-A-s1", "drq-A-s2"} <= set(runs)
+    ablation = {r.algo for r in runs.values() if r.group == "ablation"} | {"drq", "htaradrq"}
+    assert ablation == set(TABLE_III.values()) and len(TABLE_III) == 6
+    joint = runs["htaradrq-ABC-s0"]
+    assert joint.env == "A,B,C" and [s for s, _ in joint.tests] == ["A", "B", "C"]
+    assert runs["htaradrq-A-s0"].tests == [("A", 0), ("A", 1), ("A", 2), ("A", 3)]  # unseen layouts
+
+
+def test_a_run_trains_resumes_to_a_larger_budget_and_writes_its_tests(tmp_path):
+    root = tmp_path / "paper"
+    args = ["experiment", "run", "--root", str(root), "--only", "sac-B-s0", "--actors", "1",
+            "--test-episodes", "3"]
+    navctl(*args, "--budget", "300")
+    plan = json.loads(navctl("experiment", "plan", "--root", str(root), "--json").stdout)
+    row = next(r for r in plan["runs"] if r["name"] == "sac-B-s0")
+    assert row["steps"] >= 300 and row["tests_done"] == ["B"] and row["complete"]
+    test = json.loads((root / "sac-B-s0" / "test-B.json").read_text())
+    assert test["episodes"] == 3 and test["algo"] == "sac" and test["env"] == "B"
+    first = row["steps"]        # actors overshoot a budget by what is in flight
+    navctl(*args, "--budget", str(first + 300))                        # resumes, does not restart
+    row = next(r for r in json.loads(navctl("experiment", "plan", "--root", str(root), "--json").stdout)["runs"]
+               if r["name"] == "sac-B-s0")
+    assert row["steps"] >= first + 300 and row["tests_done"] == ["B"]
+    retested = json.loads((root / "sac-B-s0" / "test-B.json").read_text())["checkpoint"]
+    assert retested != test["checkpoint"], "a larger budget makes the old test stale"
+    bad = navctl("experiment", "run", "--root", str(root), "--only", "nope-A-s0", check=False)
+    assert bad.returncode == 2 and "not in the protocol" in bad.stderr
