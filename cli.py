@@ -547,18 +547,14 @@ def plot_curves(runs: list[Path] = typer.Argument(..., help="run folders (their 
     """Training curves (Fig. 5): evaluation `metric` against env steps, mean and
     spread across the seeds of each algorithm and scene."""
     from navctl.common.figures import curves_figure
+    from navctl.learner.metrics import eval_curve
 
     groups: dict[str, list] = {}
     for run in runs:
-        meta_file, metrics_file = run / "run.json", run / "metrics.jsonl"
-        if not meta_file.is_file() or not metrics_file.is_file():
-            _fail(f"{run} is not a training run (no run.json / metrics.jsonl)")
-        meta = json.loads(meta_file.read_text())
-        points = []
-        for line in metrics_file.read_text().splitlines():
-            rec = json.loads(line)
-            if rec.get("kind") == "eval" and rec.get(metric) is not None:
-                points.append((rec["step"], float(rec[metric])))
+        try:
+            meta, points = eval_curve(run, metric)
+        except ValueError as e:
+            _fail(str(e))
         if points:
             mode = " (distributed)" if meta.get("mode") == "distributed" else ""
             groups.setdefault(f"{meta['algo']} on {meta['env']}{mode}", []).append(points)
@@ -744,6 +740,17 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
     for spec in _selected(only, group):
         if not run_one(root, spec, budget, actors, episodes, typer.echo):
             raise typer.Exit(1)
+
+
+@experiment_app.command("report")
+def experiment_report(root: Path = ExpRootOpt, budget: int = BudgetOpt,
+                      out: Path = typer.Option(Path("docs/results/paper"), "--out", "-o")) -> None:
+    """Fig. 5 curves, Fig. 6 bars, Tables II and III (beside the paper's),
+    unseen layouts and the joint run, from the runs that have finished."""
+    from navctl.experiment import report
+
+    r = report(root, out, budget)
+    typer.echo(f"wrote {r['report']} ({len(r['missing'])} run(s) not finished at this budget)")
 
 
 @app.command()

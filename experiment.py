@@ -124,3 +124,99 @@ def run_one(root: Path, spec: RunSpec, budget: int, actors: int, episodes: int =
                        str(episodes), "--seed", "0", "--out", str(out)) != 0:
                 return False
     return True
+
+
+# ---------------------------------------------------------------------------
+# the report: figures and tables from whatever runs have finished
+
+# the paper's numbers (Tables II and III, and HTARADrQ's success in IV-B)
+PAPER_TABLE_II = {"sac": (37, 47, 69), "drq": (45, 59, 81), "adrq": (53, 72, 95), "taradrq": (66, 80, 104),
+                  "htaradrq": (71, 88, 111)}
+PAPER_TABLE_III = dict(zip(TABLE_III.values(), ((72, 71, 75), (74, 75, 78), (78, 77, 80), (82, 81, 84),
+                                                (77, 79, 81), (87, 84, 88))))
+
+
+def _tests(root: Path, spec: RunSpec) -> dict[tuple[str, int], dict]:
+    folder = root / spec.name
+    return {(s, k): json.loads(test_file(folder, s, k).read_text()) for s, k in spec.tests if _tested(folder, s, k)}
+
+
+def _mean(values: list[float]) -> float | None:
+    return sum(values) / len(values) if values else None
+
+
+def _cell(ours: float | None, paper: float | None, percent: bool) -> str:
+    fmt = (lambda v: f"{100 * v:.0f} %") if percent else (lambda v: f"{v:.1f}")
+    mine = "-" if ours is None else fmt(ours)
+    return mine if paper is None else f"{mine} ({paper}{' %' if percent else ''})"
+
+
+def report(root: Path, out: Path, budget: int) -> dict:
+    """Fig. 5 curves and Fig. 6 bars per scene, Tables II and III beside the
+    paper's, unseen layouts and the joint run: `out/report.md` + figures +
+    `out/results.json`. Runs not yet trained or tested are left out and named."""
+    from navctl.common.figures import curves_figure, outcome_bars
+    from navctl.learner.metrics import eval_curve
+
+    runs = protocol()
+    tests = {r.name: _tests(root, r) for r in runs}
+    state = {r.name: progress(root, r) for r in runs}
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [f"# Results: the paper's experiments on A, B, C (`cpu` preset, budget {budget:,} env steps)", "",
+             "Paper's numbers in parentheses where the rows match (AirSim scenes, 144x256 frames, their own "
+             "training budget); ours: pybullet scenes, 36x64 frames, the distributed trainer, 100 test episodes "
+             "per scene with random start and goal, mean over seeds.", ""]
+    bars = []
+    for scene in SCENES:
+        groups = {}
+        for r in runs:
+            if r.group == "main" and r.env == scene and (root / r.name / "metrics.jsonl").is_file():
+                _, points = eval_curve(root / r.name)
+                if points:
+                    groups.setdefault(r.algo, []).append(points)
+        if groups:
+            curves_figure(groups, out / f"curves-{scene}.png", "success rate (40 episodes)",
+                          f"Fig. 5: evaluations during training, scene {scene}")
+            lines += [f"![curves {scene}](curves-{scene}.png)", ""]
+        for algo in ALGOS:
+            docs = [tests[r.name][(scene, 0)] for r in runs if r.group == "main" and r.env == scene
+                    and r.algo == algo and (scene, 0) in tests[r.name]]
+            if docs:
+                bars.append({"env": scene, "label": f"{algo} (n={len(docs)})",
+                             **{k: _mean([d[k] for d in docs]) for k in ("success_rate", "collision_rate",
+                                                                        "timeout_rate")}})
+    if bars:
+        outcome_bars(bars, out / "outcomes.png", "Fig. 6: test episodes by outcome")
+        lines += ["![outcomes](outcomes.png)", ""]
+
+    def mean_of(algo: str, scene: str, key: str, group: str = "main") -> float | None:
+        vals = [tests[r.name][(scene, 0)][key] for r in runs if r.algo == algo and r.env == scene
+                and r.group in (group, "main") and (scene, 0) in tests[r.name]]
+        return _mean([v for v in vals if v is not None])
+
+    lines += ["## Table II: flight steps of collision episodes", "", "| algorithm | A | B | C |", "|---|---|---|---|"]
+    for algo in ALGOS:
+        lines.append(f"| {algo} | " + " | ".join(_cell(mean_of(algo, s, "mean_collision_steps"),
+                                                    PAPER_TABLE_II[algo][i], False)
+                                              for i, s in enumerate(SCENES)) + " |")
+    lines += ["", "## Table III: success rate of the ablation rows", "",
+              "| hierarchical | recurrence | attention | averaged | A | B | C |", "|---|---|---|---|---|---|---|"]
+    for flags, spec in TABLE_III.items():
+        marks = " | ".join("✓" if f else "-" for f in flags)
+        lines.append(f"| {marks} | " + " | ".join(_cell(mean_of(spec, s, "success_rate", "ablation"),
+                                                         PAPER_TABLE_III[spec][i], True)
+                                                   for i, s in enumerate(SCENES)) + " |")
+    lines += ["", "## Beyond the paper", "", "| policy | tested on | success | collision | timeout |", "|---|---|---|---|---|"]
+    for r in runs:
+        for (scene, layout), d in sorted(tests[r.name].items()):
+            if layout or r.group == "joint":
+                lines.append(f"| {r.name} | {scene}{f' layout {layout}' if layout else ''} | "
+                             f"{100 * d['success_rate']:.0f} % | {100 * d['collision_rate']:.0f} % | "
+                             f"{100 * d['timeout_rate']:.0f} % |")
+    missing = [n for n, st in state.items() if not (st["complete"] and st["steps"] >= budget)]
+    lines += ["", f"Not finished at this budget ({len(missing)} of {len(runs)}): " + (", ".join(missing) or "none"), ""]
+    (out / "report.md").write_text("\n".join(lines))
+    doc = {"budget": budget, "runs": list(state.values()),
+           "tests": {n: {f"{s}/{k}": d for (s, k), d in t.items()} for n, t in tests.items()}}
+    (out / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
+    return {"report": str(out / "report.md"), "missing": missing}

@@ -75,3 +75,17 @@ class Metrics:
     def close(self) -> None:
         self.file.close()
         self.tb.close()
+
+
+def eval_curve(run: Path, metric: str = "success_rate") -> tuple[dict[str, Any], list[tuple[int, float]]]:
+    """A run's `run.json` and its evaluations of `metric` against env steps
+    (for Fig. 5); ValueError if the folder is not a training run."""
+    meta_file, metrics_file = Path(run) / "run.json", Path(run) / "metrics.jsonl"
+    if not meta_file.is_file() or not metrics_file.is_file():
+        raise ValueError(f"{run} is not a training run (no run.json / metrics.jsonl)")
+    points = []
+    for line in metrics_file.read_text().splitlines():
+        rec = json.loads(line)
+        if rec.get("kind") == "eval" and rec.get(metric) is not None:
+            points.append((rec["step"], float(rec[metric])))
+    return json.loads(meta_file.read_text()), points

@@ -40,5 +40,10 @@ def test_a_run_trains_resumes_to_a_larger_budget_and_writes_its_tests(tmp_path):
     assert row["steps"] >= first + 300 and row["tests_done"] == ["B"]
     retested = json.loads((root / "sac-B-s0" / "test-B.json").read_text())["checkpoint"]
     assert retested != test["checkpoint"], "a larger budget makes the old test stale"
+    navctl("experiment", "report", "--root", str(root), "--budget", str(first + 300), "--out", str(tmp_path / "r"))
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "| sac | - (37) | " in text or "| sac | - (37) |" in text     # no crash on A: not trained there
+    assert (tmp_path / "r" / "outcomes.png").stat().st_size > 1000
+    assert "sac-B-s0" not in text.split("Not finished")[1], "the finished run is not listed as missing"
     bad = navctl("experiment", "run", "--root", str(root), "--only", "nope-A-s0", check=False)
     assert bad.returncode == 2 and "not in the protocol" in bad.stderr
