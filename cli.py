@@ -602,33 +602,18 @@ def plot_attention(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c
                                                            "or near (closest obstacle)")) -> None:
     """The T frames of one moment of a flight with their attention weights and
     the yaw rate chosen (Figs. 7-9)."""
-    import numpy as np
-
     from navctl.common import checkpoint
-    from navctl.common.agent import AgentPolicy
-    from navctl.common.figures import attention_figure
+    from navctl.common.figures import MOMENTS, attention_moment
 
-    if moment not in ("straight", "turn", "near"):
+    if moment not in MOMENTS:
         _fail(f"unknown moment {moment!r}: straight, turn or near")
     try:
         agent = checkpoint.load_agent(checkpoint_path, seed=seed)
     except checkpoint.CheckpointError as e:
         _fail(str(e))
     e = _make_env(env, agent.cfg.height, agent.cfg.width, 0)
-    policy = AgentPolicy(agent)
-    obs, _ = e.reset(seed=seed)
-    record, done = [], False
-    while not done:
-        action = policy.act(obs)
-        record.append((agent.window.copy(), policy.last.attention, float(action[0]), e.top_view(384)))
-        obs, _, terminated, truncated, info = e.step(action)
-        done = terminated or truncated
+    attention_moment(agent, e, seed, moment, out)
     e.close()
-    score = {"straight": lambda r: -abs(r[2]), "turn": lambda r: abs(r[2]),
-             "near": lambda r: -float(np.percentile(r[0][-1], 5))}[moment]
-    frames, weights, a, top = max(record[agent.cfg.net.frames - 1:] or record, key=score)
-    attention_figure(frames, weights, a * e.cfg.yaw_rate_max_deg, top, out,
-                     f"{agent.cfg.algo.name} on {env}, episode seed {seed}, {moment} ({info['outcome']})")
     typer.echo(f"wrote {out}")
 
 

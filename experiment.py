@@ -151,6 +151,27 @@ def _cell(ours: float | None, paper: float | None, percent: bool) -> str:
     return mine if paper is None else f"{mine} ({paper}{' %' if percent else ''})"
 
 
+def _attention(root: Path, out: Path, tests: dict) -> list[str]:
+    """Figs. 7-9: flying straight, turning and near an obstacle, drawn from
+    each scene's tested htaradrq run (seed 0), on its first test episode."""
+    from navctl.common import checkpoint
+    from navctl.common.env import UAVNavEnv
+    from navctl.common.figures import MOMENTS, attention_moment
+
+    lines = []
+    for scene in SCENES:
+        name = f"htaradrq-{scene}-s0"
+        if (scene, 0) not in tests[name]:
+            continue
+        agent = checkpoint.load_agent(root / name)
+        env = UAVNavEnv(scene, height=agent.cfg.height, width=agent.cfg.width)
+        for moment in MOMENTS:
+            attention_moment(agent, env, 0, moment, out / f"attention-{scene}-{moment}.png")
+        env.close()
+        lines += [" ".join(f"![{moment} {scene}](attention-{scene}-{moment}.png)" for moment in MOMENTS), ""]
+    return lines
+
+
 def report(root: Path, out: Path, budget: int) -> dict:
     """Fig. 5 curves and Fig. 6 bars per scene, Tables II and III beside the
     paper's, unseen layouts and the joint run: `out/report.md` + figures +
@@ -188,6 +209,7 @@ def report(root: Path, out: Path, budget: int) -> dict:
     if bars:
         outcome_bars(bars, out / "outcomes.png", "Fig. 6: test episodes by outcome")
         lines += ["![outcomes](outcomes.png)", ""]
+    lines += _attention(root, out, tests)
 
     def mean_of(algo: str, scene: str, key: str, group: str = "main") -> float | None:
         vals = [tests[r.name][(scene, 0)][key] for r in runs if r.algo == algo and r.env == scene

@@ -103,3 +103,28 @@ def attention_figure(frames: np.ndarray, weights: np.ndarray | None, yaw_rate_de
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
     plt.close(fig)
+
+
+MOMENTS = ("straight", "turn", "near")
+
+
+def attention_moment(agent, env, seed: int, moment: str, out: Path) -> str:
+    """Fly one evaluation episode and draw the moment of it that is the most
+    `straight` (smallest yaw rate), the sharpest `turn` or the `near`est to
+    an obstacle (Figs. 7-9); returns the episode's outcome."""
+    from navctl.common.acting import AgentPolicy
+
+    policy = AgentPolicy(agent)
+    obs, _ = env.reset(seed=seed)
+    record, done = [], False
+    while not done:
+        action = policy.act(obs)
+        record.append((agent.window.copy(), policy.last.attention, float(action[0]), env.top_view(384)))
+        obs, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+    score = {"straight": lambda r: -abs(r[2]), "turn": lambda r: abs(r[2]),
+             "near": lambda r: -float(np.percentile(r[0][-1], 5))}[moment]
+    frames, weights, a, top = max(record[agent.window.shape[0] - 1:] or record, key=score)
+    attention_figure(frames, weights, a * env.cfg.yaw_rate_max_deg, top, out,
+                     f"{agent.cfg.algo.name} on {env.scene.key}, episode seed {seed}, {moment} ({info['outcome']})")
+    return info["outcome"]

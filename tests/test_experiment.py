@@ -47,3 +47,23 @@ def test_a_run_trains_resumes_to_a_larger_budget_and_writes_its_tests(tmp_path):
     assert "sac-B-s0" not in text.split("Not finished")[1], "the finished run is not listed as missing"
     bad = navctl("experiment", "run", "--root", str(root), "--only", "nope-A-s0", check=False)
     assert bad.returncode == 2 and "not in the protocol" in bad.stderr
+
+
+def test_report_draws_attention_and_fills_tables_from_tested_runs(tmp_path):
+    """A tested htaradrq run (the shipped A policy, tested for real on 3
+    episodes) fills its cells and gets its attention figures."""
+    import shutil
+    from pathlib import Path
+
+    model = Path(__file__).resolve().parent.parent / "models" / "htaradrq-A-cpu"
+    run = tmp_path / "paper" / "htaradrq-A-s0"
+    shutil.copytree(model, run)
+    navctl("eval", "-c", str(run), "--env", "A", "--episodes", "3", "--seed", "0", "--out", str(run / "test-A.json"))
+    navctl("experiment", "report", "--root", str(tmp_path / "paper"), "--budget", "60000", "--out",
+           str(tmp_path / "r"))
+    text = (tmp_path / "r" / "report.md").read_text()
+    success = json.loads((run / "test-A.json").read_text())["success_rate"]
+    assert f"| ✓ | ✓ | ✓ | ✓ | {100 * success:.0f} % (87 %) |" in text
+    for moment in ("straight", "turn", "near"):
+        assert (tmp_path / "r" / f"attention-A-{moment}.png").stat().st_size > 1000
+    assert "htaradrq-A-s0" in text.split("Not finished")[1], "its unseen-layout tests are still missing"
