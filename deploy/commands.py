@@ -113,7 +113,8 @@ def bridge(vehicle: str = VehicleOpt,
     b = Bridge(session, vehicle, link, cfg, log=typer.echo)
     typer.echo(f"bridge: vehicle {vehicle!r} <-> {mavlink}, deadman {deadman:g} s, setpoints {setpoint_hz:g} Hz")
     b.run(stop)
-    typer.echo(f"bridge: stopped; {b.setpoints} setpoints sent, rejected {dict(b.rejects) or 'nothing'}")
+    typer.echo(f"bridge: stopped; {b.setpoints} setpoints sent, {b.clamped} clamped, "
+               f"rejected {dict(b.rejects) or 'nothing'}")
     b.close()
     link.close()
     session.close()
