@@ -220,6 +220,8 @@ def train(algo: str = AlgoOpt,
           actors: int = typer.Option(2, "--actors", min=1, help="actor processes on this machine"),
           serial: bool = typer.Option(False, "--serial", help="Algorithm 1 in this one process, no bus"),
           free_running: bool = typer.Option(False, help="update as fast as possible (no insert ratio)"),
+          threads: Optional[int] = typer.Option(None, "--threads", min=1, help="the learner's torch threads "
+                                                "(default: the cores less the actors, at least 1)"),
           sets: list[str] = SetOpt) -> None:
     """Train one algorithm: a learner and N local actor processes over a
     loopback Zenoh bus (no router), or with --serial the one-process loop."""
@@ -239,13 +241,13 @@ def train(algo: str = AlgoOpt,
 
             train_serial(cfg, envs[0], out, seed=seed, resume=resume, log=typer.echo, stop=stop.is_set)
         else:
-            _train_distributed(cfg, envs, out, seed, resume, actors, free_running, stop)
+            _train_distributed(cfg, envs, out, seed, resume, actors, free_running, threads, stop)
     except checkpoint.CheckpointError as e:
         _fail(str(e))
 
 
 def _train_distributed(cfg, envs: list[str], out: Path, seed: int, resume: bool, n: int, free_running: bool,
-                       stop) -> None:
+                       threads: Optional[int], stop) -> None:
     """One machine: the learner listens on a free loopback port, a supervisor
     thread keeps N actors (and one evaluation actor per scene) connected to it."""
     import threading
@@ -258,7 +260,8 @@ def _train_distributed(cfg, envs: list[str], out: Path, seed: int, resume: bool,
 
     import torch
 
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) - n))  # the actors need cores too
+    torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) - n))  # the actors need cores too
+    typer.echo(f"learner on {torch.get_num_threads()} torch thread(s)")
     endpoint = free_tcp_endpoint()
     run = _run_name(out)
     learner = Learner(cfg, LearnerOptions(run=run, out=out, listen=[endpoint], resume=resume,
@@ -715,16 +718,18 @@ def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt,
 def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                    only: Optional[str] = typer.Option(None, help="comma list of run names"),
                    group: Optional[str] = typer.Option(None, help="main, ablation or joint"),
-                   actors: int = typer.Option(2, "--actors", min=1),
+                   actors: int = typer.Option(2, "--actors", min=1, help="actor processes per run"),
+                   jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="runs trained at the same time, "
+                                            "each logging to ROOT/<name>.log"),
                    episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene")
                    ) -> None:
     """Train (or resume) each selected run to the budget and write its final
-    tests; Ctrl-C stops with a checkpoint, run again to continue."""
-    from navctl.experiment import run_one
+    tests; Ctrl-C stops every run with a checkpoint, run again to continue."""
+    from navctl.experiment import Launcher, run_all
 
-    for spec in _selected(only, group):
-        if not run_one(root, spec, budget, actors, episodes, typer.echo):
-            raise typer.Exit(1)
+    launch = Launcher(actors=actors, episodes=episodes, stop=_stop_on_signals())
+    if not run_all(root, _selected(only, group), budget, launch, jobs, typer.echo):
+        raise typer.Exit(1)
 
 
 @experiment_app.command("report")

@@ -21,9 +21,14 @@ The protocol:
 from __future__ import annotations
 
 import json
+import os
+import queue
+import signal
 import subprocess
 import sys
-from dataclasses import asdict, dataclass
+import threading
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 ALGOS = ("sac", "drq", "adrq", "taradrq", "htaradrq")
@@ -100,30 +105,101 @@ def progress(root: Path, spec: RunSpec) -> dict:
     return {**asdict(spec), "steps": steps, "tests_done": done, "complete": len(done) == len(spec.tests)}
 
 
-def _navctl(*args: str) -> int:
-    return subprocess.call([sys.executable, "-m", "navctl.cli", *args])
+@dataclass
+class Launcher:
+    """How the protocol starts its `navctl train` / `navctl eval` children.
+
+    A stop (the parent's Ctrl-C or SIGTERM sets `stop`) reaches each child as
+    one SIGINT, on which it checkpoints and exits; the parent waits for that.
+    (Left to `subprocess.call`, an interrupt of the parent kills the child,
+    possibly in the middle of writing its checkpoint.)"""
+
+    actors: int = 2
+    episodes: int = TEST_EPISODES      # final test episodes per scene
+    threads: int | None = None         # the learner's torch threads (None: train's default)
+    stop: threading.Event = field(default_factory=threading.Event)
+
+    def __call__(self, *args: str, log_file: Path | None = None) -> int:
+        if self.stop.is_set():
+            return 130
+        with open(log_file, "a") if log_file else nullcontext() as out:
+            child = subprocess.Popen([sys.executable, "-m", "navctl.cli", *args], stdout=out,
+                                     stderr=subprocess.STDOUT if out else None)
+            interrupted = False
+            while True:
+                try:
+                    return child.wait(timeout=0.5)
+                except subprocess.TimeoutExpired:
+                    if self.stop.is_set() and not interrupted:
+                        child.send_signal(signal.SIGINT)
+                        interrupted = True
 
 
-def run_one(root: Path, spec: RunSpec, budget: int, actors: int, episodes: int = TEST_EPISODES, log=print) -> bool:
+def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
+            log_file: Path | None = None) -> bool:
     """Train (or resume) to the budget, then the final tests; False if stopped early."""
     folder = root / spec.name
     state = progress(root, spec)
     if state["steps"] < budget:
         resume = ["--resume"] if state["steps"] > 0 else ["--algo", spec.algo, "--env", spec.env, "--preset", "cpu",
                                                            "--seed", str(spec.seed)]
+        threads = [] if launch.threads is None else ["--threads", str(launch.threads)]
         log(f"{spec.name}: training from {state['steps']} to {budget} env steps")
-        rc = _navctl("train", *resume, "--steps", str(budget), "--actors", str(actors), "--out", str(folder))
+        rc = launch("train", *resume, "--steps", str(budget), "--actors", str(launch.actors), *threads,
+                    "--out", str(folder), log_file=log_file)
         if rc != 0 or progress(root, spec)["steps"] < budget:
             log(f"{spec.name}: stopped at {progress(root, spec)['steps']} steps (exit {rc}); run again to continue")
             return False
     for scene, layout in spec.tests:
         out = test_file(folder, scene, layout)
         if not _tested(folder, scene, layout):
-            log(f"{spec.name}: final test on {scene} (layout {layout}), {episodes} episodes")
-            if _navctl("eval", "-c", str(folder), "--env", scene, "--layout-seed", str(layout), "--episodes",
-                       str(episodes), "--seed", "0", "--out", str(out)) != 0:
+            log(f"{spec.name}: final test on {scene} (layout {layout}), {launch.episodes} episodes")
+            if launch("eval", "-c", str(folder), "--env", scene, "--layout-seed", str(layout), "--episodes",
+                      str(launch.episodes), "--seed", "0", "--out", str(out), log_file=log_file) != 0:
                 return False
+    log(f"{spec.name}: done")
     return True
+
+
+def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, jobs: int = 1, log=print) -> bool:
+    """The runs in protocol order, `jobs` at a time. With one job a run's
+    output is this process's; with several, each run (its own learner and
+    actors) writes `ROOT/<name>.log` and its learner gets an equal share of the
+    cores less its actors' (they idle most of the time, throttled by the
+    learner's update ratio, so one learner thread per core is the useful
+    parallelism on a small machine). Once a run stops early (a stop, a
+    failure) no further run starts. True when every run finished."""
+    if jobs > 1 and launch.threads is None:
+        launch = replace(launch, threads=max(1, (os.cpu_count() or 1) // jobs - launch.actors))
+    pending: "queue.Queue[RunSpec]" = queue.Queue()
+    for spec in specs:
+        pending.put(spec)
+    failed = threading.Event()
+
+    def worker() -> None:
+        while not failed.is_set():
+            try:
+                spec = pending.get_nowait()
+            except queue.Empty:
+                return
+            log_file = None
+            if jobs > 1:
+                root.mkdir(parents=True, exist_ok=True)
+                log_file = root / f"{spec.name}.log"
+                log(f"{spec.name}: output in {log_file}")
+            try:
+                if not run_one(root, spec, budget, launch, log, log_file):
+                    failed.set()
+            except BaseException:
+                failed.set()
+                raise
+
+    workers = [threading.Thread(target=worker, name=f"job{i}") for i in range(max(1, min(jobs, len(specs))))]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    return not failed.is_set() and pending.empty()
 
 
 # ---------------------------------------------------------------------------

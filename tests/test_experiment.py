@@ -4,6 +4,7 @@ trained, resumed and tested through `navctl experiment`."""
 from __future__ import annotations
 
 import json
+import os
 
 from navctl.experiment import TABLE_III, protocol
 from test_cli import navctl
@@ -23,14 +24,18 @@ def test_the_protocol_holds_the_papers_runs():
     assert runs["htaradrq-A-s0"].tests == [("A", 0), ("A", 1), ("A", 2), ("A", 3)]  # unseen layouts
 
 
-def test_a_run_trains_resumes_to_a_larger_budget_and_writes_its_tests(tmp_path):
+def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_tests(tmp_path):
     root = tmp_path / "paper"
-    args = ["experiment", "run", "--root", str(root), "--only", "sac-B-s0", "--actors", "1",
-            "--test-episodes", "3"]
-    navctl(*args, "--budget", "300")
-    plan = json.loads(navctl("experiment", "plan", "--root", str(root), "--json").stdout)
-    row = next(r for r in plan["runs"] if r["name"] == "sac-B-s0")
-    assert row["steps"] >= 300 and row["tests_done"] == ["B"] and row["complete"]
+    args = ["experiment", "run", "--root", str(root), "--actors", "1", "--test-episodes", "3"]
+    navctl(*args, "--only", "sac-B-s0,sac-C-s0", "--jobs", "2", "--budget", "300")
+    plan = {r["name"]: r for r in json.loads(navctl("experiment", "plan", "--root", str(root), "--json").stdout)["runs"]}
+    for name, scene in (("sac-B-s0", "B"), ("sac-C-s0", "C")):
+        assert plan[name]["steps"] >= 300 and plan[name]["tests_done"] == [scene] and plan[name]["complete"]
+        log = (root / f"{name}.log").read_text()    # with --jobs each run logs to its own file
+        threads = max(1, (os.cpu_count() or 1) // 2 - 1)   # an equal share of the cores less one actor
+        assert f"train sac on {scene}" in log and f"learner on {threads} torch thread(s)" in log
+    row = plan["sac-B-s0"]
+    args += ["--only", "sac-B-s0"]
     test = json.loads((root / "sac-B-s0" / "test-B.json").read_text())
     assert test["episodes"] == 3 and test["algo"] == "sac" and test["env"] == "B"
     first = row["steps"]        # actors overshoot a budget by what is in flight
@@ -67,3 +72,33 @@ def test_report_draws_attention_and_fills_tables_from_tested_runs(tmp_path):
     for moment in ("straight", "turn", "near"):
         assert (tmp_path / "r" / f"attention-A-{moment}.png").stat().st_size > 1000
     assert "htaradrq-A-s0" in text.split("Not finished")[1], "its unseen-layout tests are still missing"
+
+
+def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(tmp_path):
+    """SIGINT to `navctl experiment run` alone (not its process group): the
+    training child gets it, checkpoints, and the parent exits 1 saying so."""
+    import signal
+    import subprocess
+    import time
+
+    from test_cli import NAVCTL
+
+    root = tmp_path / "paper"
+    proc = subprocess.Popen([NAVCTL, "experiment", "run", "--root", str(root), "--only", "sac-A-s0", "--actors", "1",
+                             "--budget", "1000000"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        metrics = root / "sac-A-s0" / "metrics.jsonl"
+        while time.monotonic() < deadline and not (metrics.is_file() and metrics.stat().st_size > 0):
+            time.sleep(0.5)
+        assert metrics.is_file(), "training never started"
+        os.kill(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 1, out
+    assert "checkpoint at step" in out and "run again to continue" in out
+    plan = json.loads(navctl("experiment", "plan", "--root", str(root), "--json").stdout)
+    assert next(r for r in plan["runs"] if r["name"] == "sac-A-s0")["steps"] > 0
