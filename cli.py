@@ -700,7 +700,7 @@ def _selected(only: Optional[str], group: Optional[str]):
 def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                     as_json: bool = typer.Option(False, "--json")) -> None:
     """Every run of the protocol, with how far it has got."""
-    from navctl.experiment import progress
+    from navctl.experiment import finished, progress
 
     rows = [progress(root, r) for r in _selected(None, None)]
     if as_json:
@@ -710,14 +710,14 @@ def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt,
     for r in rows:
         tests = ", ".join(r["tests_done"]) or "-"
         typer.echo(f"{r['name']:<40}{r['group']:<10}{r['env']:<10}{r['steps']:>9}  {tests}")
-    done = sum(r["complete"] and r["steps"] >= budget for r in rows)
+    done = sum(finished(r, budget) for r in rows)
     typer.echo(f"{done}/{len(rows)} runs complete at a budget of {budget:,} env steps ({root})")
 
 
 @experiment_app.command("run")
 def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                    only: Optional[str] = typer.Option(None, help="comma list of run names"),
-                   group: Optional[str] = typer.Option(None, help="main, ablation or joint"),
+                   group: Optional[str] = typer.Option(None, help="main, ablation, joint or baseline"),
                    actors: int = typer.Option(2, "--actors", min=1, help="actor processes per run"),
                    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="runs trained at the same time, "
                                             "each logging to ROOT/<name>.log"),

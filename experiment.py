@@ -13,6 +13,8 @@ The protocol:
 - ablation (Table III): the four rows that are none of the five algorithms,
   on A (hierarchical alone on DrQ, + recurrence, + recurrence + attention,
   + averaged);
+- baselines: random and greedy flown on the same test episodes (nothing to
+  train; greedy also on the unseen layouts);
 - beyond the paper: one htaradrq trained on A+B+C together (actors spread
   over the scenes) and tested on each; the A-trained htaradrq tested on A
   layouts it never saw (layout seeds 1-3).
@@ -32,6 +34,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 ALGOS = ("sac", "drq", "adrq", "taradrq", "htaradrq")
+BASELINES = ("random", "greedy")
 SCENES = ("A", "B", "C")
 # Table III: (hierarchical, recurrence, attention, averaged) -> switch spec
 TABLE_III = {
@@ -52,13 +55,18 @@ class RunSpec:
     algo: str           # an algorithm name or a switch spec
     env: str            # the scene(s) it trains on, "A,B,C" for the joint run
     seed: int
-    group: str          # main, ablation or joint
+    group: str          # main, ablation, joint or baseline
+
+    @property
+    def trains(self) -> bool:
+        return self.group != "baseline"
 
     @property
     def tests(self) -> list[tuple[str, int]]:
         """(scene, layout seed) of its final tests."""
         scenes = [(s, 0) for s in self.env.split(",")]
-        if self.group == "main" and self.algo == "htaradrq" and self.env == "A" and self.seed == 0:
+        if self.env == "A" and self.seed == 0 and (self.group, self.algo) in (("main", "htaradrq"),
+                                                                               ("baseline", "greedy")):
             scenes += [("A", k) for k in UNSEEN_LAYOUTS]
         return scenes
 
@@ -76,6 +84,7 @@ def protocol() -> list[RunSpec]:
     runs += [RunSpec(f"{_slug(spec)}-A-s0", spec, "A", 0, "ablation") for spec in TABLE_III.values()
              if spec not in ALGOS]
     runs.append(RunSpec("htaradrq-ABC-s0", "htaradrq", "A,B,C", 0, "joint"))
+    runs += [RunSpec(f"{policy}-{env}", policy, env, 0, "baseline") for policy in BASELINES for env in SCENES]
     return runs
 
 
@@ -90,9 +99,9 @@ def _latest(folder: Path) -> str:
 
 def _tested(folder: Path, scene: str, layout: int) -> bool:
     """A final test exists and is of the newest checkpoint (a larger budget
-    makes the old tests stale)."""
+    makes the old tests stale); a baseline's has no checkpoint."""
     out = test_file(folder, scene, layout)
-    return out.is_file() and Path(json.loads(out.read_text())["checkpoint"]).name == _latest(folder)
+    return out.is_file() and Path(json.loads(out.read_text()).get("checkpoint", "")).name == _latest(folder)
 
 
 def progress(root: Path, spec: RunSpec) -> dict:
@@ -103,6 +112,11 @@ def progress(root: Path, spec: RunSpec) -> dict:
         steps = int(json.loads((folder / "checkpoints" / _latest(folder) / "state.json").read_text())["step"])
     done = [f"{s}{'' if k == 0 else f'/L{k}'}" for s, k in spec.tests if _tested(folder, s, k)]
     return {**asdict(spec), "steps": steps, "tests_done": done, "complete": len(done) == len(spec.tests)}
+
+
+def finished(row: dict, budget: int) -> bool:
+    """A `progress` row is trained to the budget (a baseline has nothing to train) and tested."""
+    return row["complete"] and (row["group"] == "baseline" or row["steps"] >= budget)
 
 
 @dataclass
@@ -140,7 +154,7 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
     """Train (or resume) to the budget, then the final tests; False if stopped early."""
     folder = root / spec.name
     state = progress(root, spec)
-    if state["steps"] < budget:
+    if spec.trains and state["steps"] < budget:
         resume = ["--resume"] if state["steps"] > 0 else ["--algo", spec.algo, "--env", spec.env, "--preset", "cpu",
                                                            "--seed", str(spec.seed)]
         threads = [] if launch.threads is None else ["--threads", str(launch.threads)]
@@ -154,8 +168,11 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
         out = test_file(folder, scene, layout)
         if not _tested(folder, scene, layout):
             log(f"{spec.name}: final test on {scene} (layout {layout}), {launch.episodes} episodes")
-            if launch("eval", "-c", str(folder), "--env", scene, "--layout-seed", str(layout), "--episodes",
-                      str(launch.episodes), "--seed", "0", "--out", str(out), log_file=log_file) != 0:
+            folder.mkdir(parents=True, exist_ok=True)
+            flown = ["eval", "-c", str(folder)] if spec.trains else \
+                ["env", "rollout", "--policy", spec.algo, "--height", "36", "--width", "64"]  # the cpu preset's
+            if launch(*flown, "--env", scene, "--layout-seed", str(layout), "--episodes", str(launch.episodes),
+                      "--seed", "0", "--out", str(out), log_file=log_file) != 0:
                 return False
     log(f"{spec.name}: done")
     return True
@@ -262,8 +279,10 @@ def report(root: Path, out: Path, budget: int) -> dict:
     lines = [f"# Results: the paper's experiments on A, B, C (`cpu` preset, budget {budget:,} env steps)", "",
              "Paper's numbers in parentheses where the rows match (AirSim scenes, 144x256 frames, their own "
              "training budget); ours: pybullet scenes, 36x64 frames, the distributed trainer, 100 test episodes "
-             "per scene with random start and goal, mean over seeds.", ""]
+             "per scene with random start and goal (the same episodes for every policy), mean over seeds (3 for "
+             "htaradrq and drq on A, 1 elsewhere).", ""]
     bars = []
+    compared = ("main", "baseline")
     for scene in SCENES:
         groups = {}
         for r in runs:
@@ -272,11 +291,13 @@ def report(root: Path, out: Path, budget: int) -> dict:
                 if points:
                     groups.setdefault(r.algo, []).append(points)
         if groups:
+            flat = {f"{p} (test)": tests[f"{p}-{scene}"][(scene, 0)]["success_rate"] for p in BASELINES
+                    if (scene, 0) in tests[f"{p}-{scene}"]}
             curves_figure(groups, out / f"curves-{scene}.png", "success rate (40 episodes)",
-                          f"Fig. 5: evaluations during training, scene {scene}")
+                          f"Fig. 5: evaluations during training, scene {scene} (budget {budget:,})", flat)
             lines += [f"![curves {scene}](curves-{scene}.png)", ""]
-        for algo in ALGOS:
-            docs = [tests[r.name][(scene, 0)] for r in runs if r.group == "main" and r.env == scene
+        for algo in BASELINES + ALGOS:
+            docs = [tests[r.name][(scene, 0)] for r in runs if r.group in compared and r.env == scene
                     and r.algo == algo and (scene, 0) in tests[r.name]]
             if docs:
                 bars.append({"env": scene, "label": f"{algo} (n={len(docs)})",
@@ -289,13 +310,13 @@ def report(root: Path, out: Path, budget: int) -> dict:
 
     def mean_of(algo: str, scene: str, key: str, group: str = "main") -> float | None:
         vals = [tests[r.name][(scene, 0)][key] for r in runs if r.algo == algo and r.env == scene
-                and r.group in (group, "main") and (scene, 0) in tests[r.name]]
+                and r.group in (group, *compared) and (scene, 0) in tests[r.name]]
         return _mean([v for v in vals if v is not None])
 
     lines += ["## Table II: flight steps of collision episodes", "", "| algorithm | A | B | C |", "|---|---|---|---|"]
-    for algo in ALGOS:
-        lines.append(f"| {algo} | " + " | ".join(_cell(mean_of(algo, s, "mean_collision_steps"),
-                                                    PAPER_TABLE_II[algo][i], False)
+    for algo in BASELINES + ALGOS:
+        paper = PAPER_TABLE_II.get(algo, (None,) * len(SCENES))
+        lines.append(f"| {algo} | " + " | ".join(_cell(mean_of(algo, s, "mean_collision_steps"), paper[i], False)
                                               for i, s in enumerate(SCENES)) + " |")
     lines += ["", "## Table III: success rate of the ablation rows", "",
               "| hierarchical | recurrence | attention | averaged | A | B | C |", "|---|---|---|---|---|---|---|"]
@@ -311,7 +332,7 @@ def report(root: Path, out: Path, budget: int) -> dict:
                 lines.append(f"| {r.name} | {scene}{f' layout {layout}' if layout else ''} | "
                              f"{100 * d['success_rate']:.0f} % | {100 * d['collision_rate']:.0f} % | "
                              f"{100 * d['timeout_rate']:.0f} % |")
-    missing = [n for n, st in state.items() if not (st["complete"] and st["steps"] >= budget)]
+    missing = [n for n, st in state.items() if not finished(st, budget)]
     lines += ["", f"Not finished at this budget ({len(missing)} of {len(runs)}): " + (", ".join(missing) or "none"), ""]
     (out / "report.md").write_text("\n".join(lines))
     doc = {"budget": budget, "runs": list(state.values()),

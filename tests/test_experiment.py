@@ -22,18 +22,24 @@ def test_the_protocol_holds_the_papers_runs():
     joint = runs["htaradrq-ABC-s0"]
     assert joint.env == "A,B,C" and [s for s, _ in joint.tests] == ["A", "B", "C"]
     assert runs["htaradrq-A-s0"].tests == [("A", 0), ("A", 1), ("A", 2), ("A", 3)]  # unseen layouts
+    baselines = [r for r in runs.values() if r.group == "baseline"]
+    assert {(r.algo, r.env) for r in baselines} == {(p, e) for p in ("random", "greedy") for e in "ABC"}
+    assert not any(r.trains for r in baselines) and runs["greedy-A"].tests == runs["htaradrq-A-s0"].tests
 
 
 def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_tests(tmp_path):
     root = tmp_path / "paper"
     args = ["experiment", "run", "--root", str(root), "--actors", "1", "--test-episodes", "3"]
-    navctl(*args, "--only", "sac-B-s0,sac-C-s0", "--jobs", "2", "--budget", "300")
+    navctl(*args, "--only", "sac-B-s0,sac-C-s0,greedy-B", "--jobs", "2", "--budget", "300")
     plan = {r["name"]: r for r in json.loads(navctl("experiment", "plan", "--root", str(root), "--json").stdout)["runs"]}
     for name, scene in (("sac-B-s0", "B"), ("sac-C-s0", "C")):
         assert plan[name]["steps"] >= 300 and plan[name]["tests_done"] == [scene] and plan[name]["complete"]
         log = (root / f"{name}.log").read_text()    # with --jobs each run logs to its own file
         threads = max(1, (os.cpu_count() or 1) // 2 - 1)   # an equal share of the cores less one actor
         assert f"train sac on {scene}" in log and f"learner on {threads} torch thread(s)" in log
+    assert plan["greedy-B"]["complete"] and plan["greedy-B"]["steps"] == 0      # a baseline: tested, not trained
+    greedy = json.loads((root / "greedy-B" / "test-B.json").read_text())
+    assert greedy["policy"] == "greedy" and greedy["episodes"] == 3 and greedy["seed"] == 0
     row = plan["sac-B-s0"]
     args += ["--only", "sac-B-s0"]
     test = json.loads((root / "sac-B-s0" / "test-B.json").read_text())
@@ -49,7 +55,10 @@ def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_test
     text = (tmp_path / "r" / "report.md").read_text()
     assert "| sac | - (37) | " in text or "| sac | - (37) |" in text     # no crash on A: not trained there
     assert (tmp_path / "r" / "outcomes.png").stat().st_size > 1000
-    assert "sac-B-s0" not in text.split("Not finished")[1], "the finished run is not listed as missing"
+    not_finished = text.split("Not finished")[1]
+    assert "sac-B-s0" not in not_finished and "greedy-B" not in not_finished and "greedy-A" in not_finished
+    crash = greedy["mean_collision_steps"]
+    assert f"| greedy | - | {'-' if crash is None else f'{crash:.1f}'} | - |" in text   # Table II, no paper row
     bad = navctl("experiment", "run", "--root", str(root), "--only", "nope-A-s0", check=False)
     assert bad.returncode == 2 and "not in the protocol" in bad.stderr
 
