@@ -6,6 +6,7 @@ how code gets executed (REFERENCES).
 Layout of a run folder:
     run/config.json                 the TrainConfig the run was started with
     run/checkpoints/step_000500/    networks.safetensors, optim.safetensors, state.json
+                                    (+ replay.npz in the newest checkpoint only)
     run/checkpoints/latest          name of the newest complete checkpoint
 A checkpoint folder is written under a temporary name and renamed when
 complete, so a crash mid-write never leaves a half checkpoint as `latest`.
@@ -17,7 +18,7 @@ import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from safetensors import SafetensorError
@@ -56,8 +57,12 @@ def _unflatten_optim(prefix: str, tensors: dict[str, torch.Tensor], meta: dict[s
 
 
 def save(run: Path, step: int, modules: dict[str, torch.nn.Module],
-         optimizers: dict[str, torch.optim.Optimizer], state: dict[str, Any], cfg: TrainConfig) -> Path:
-    """Write checkpoint `step` of a run; returns its folder."""
+         optimizers: dict[str, torch.optim.Optimizer], state: dict[str, Any], cfg: TrainConfig,
+         large: dict[str, Callable[[Path], None]] | None = None) -> Path:
+    """Write checkpoint `step` of a run; returns its folder. `large` names
+    files (the replay) and their writers: they are written into this
+    checkpoint before it becomes `latest`, and removed from the older ones
+    after (a run keeps one copy, not one per checkpoint)."""
     ckdir = run / "checkpoints"
     ckdir.mkdir(parents=True, exist_ok=True)
     final = ckdir / f"step_{step:09d}"
@@ -76,10 +81,16 @@ def save(run: Path, step: int, modules: dict[str, torch.nn.Module],
     doc = {"format": FORMAT, "step": step, "algo": cfg.algo.name, "config": cfg.to_dict(),
            "optim": opt_meta, "state": state}
     (tmp / "state.json").write_text(json.dumps(doc, indent=1))
+    for name, write in (large or {}).items():
+        write(tmp / name)
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
     (ckdir / "latest.tmp").write_text(final.name)
     os.replace(ckdir / "latest.tmp", ckdir / "latest")
+    for name in large or {}:
+        for old in ckdir.glob(f"step_*/{name}"):
+            if old.parent != final:
+                old.unlink()
     return final
 
 

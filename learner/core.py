@@ -17,7 +17,7 @@ import torch
 from navctl.common.agent import Agent
 from navctl.common.config import TrainConfig
 from navctl.common import checkpoint
-from navctl.learner.replay import Replay
+from navctl.learner.replay import REPLAY_FILE, Replay
 from navctl.learner.updates import MasterLearner, SubLearner
 
 
@@ -99,11 +99,23 @@ class HTARADrQ:
                  "torch_rng": torch.get_rng_state().tolist(),
                  "updates": [s.updates for s in self.subs],
                  "master_net_updates": self.master.updates if self.master else 0, **extra}
-        return checkpoint.save(Path(run), self.counters.env_steps, modules, optims, state, self.cfg)
+        return checkpoint.save(Path(run), self.counters.env_steps, modules, optims, state, self.cfg,
+                               large={REPLAY_FILE: self.replay.save})
 
     def load(self, path: Path, with_optimizers: bool = True) -> dict[str, Any]:
+        """Networks, optimisers, counters, RNG states and, where the checkpoint
+        carries one, the replay."""
         modules, optims = self._named()
         state = checkpoint.load(path, modules, optims if with_optimizers else {}, self.cfg)
+        saved = checkpoint.resolve(path) / REPLAY_FILE
+        if with_optimizers and saved.is_file():
+            replay = Replay(self.cfg)
+            try:
+                replay.load(saved)
+            except ValueError as e:
+                raise checkpoint.CheckpointError(f"replay: {e} (delete {saved} to resume with an empty "
+                                                 "replay, refilled as at the start)") from None
+            self.replay = replay
         self.counters = Counters(**state["counters"])
         self.rng.bit_generator.state = state["rng"]
         self.gen.set_state(torch.tensor(state["torch_gen"], dtype=torch.uint8))

@@ -14,17 +14,41 @@ multiplies RAM by T x 2):
   the master's ring holds segments of N steps with their summed reward
   (Eq. 8). One store serves them all, sized so the oldest transition any ring
   can hold still has its frames.
+- The whole replay travels with a run's newest checkpoint (`replay.npz`,
+  plain arrays, no pickle), so a run resumed in the next session learns on
+  the same data instead of refilling an empty replay.
 """
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from navctl.common.config import TrainConfig
 from navctl.common.networks import STATE_DIM
+
+REPLAY_FILE = "replay.npz"
+
+
+def _restore(target: object, arrays: dict[str, np.ndarray], names: tuple[str, ...], capacity: int,
+             count: int, what: str) -> None:
+    """Copy saved arrays (the first min(count, capacity) slots) into `target`'s,
+    refusing a missing key, another dtype or element shape, or a wrong length."""
+    n = min(count, capacity)
+    for name in names:
+        mine = getattr(target, name)
+        saved = arrays.get(name)
+        if saved is None:
+            raise ValueError(f"{what}: no {name!r} array")
+        if saved.dtype != mine.dtype or saved.shape != (n, *mine.shape[1:]):
+            raise ValueError(f"{what}: {name!r} is {saved.dtype}{list(saved.shape)}, this configuration "
+                             f"needs {mine.dtype}{[n, *mine.shape[1:]]}")
+    for name in names:
+        getattr(target, name)[:n] = arrays[name]
 
 
 class FrameStore:
@@ -66,6 +90,19 @@ class FrameStore:
     def nbytes(self) -> int:
         return self.frames.nbytes + self.states.nbytes + self.prev.nbytes
 
+    _ARRAYS = ("frames", "states", "prev")
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        n = min(self.count, self.capacity)
+        return {**{name: getattr(self, name)[:n] for name in self._ARRAYS}, "count": np.array(self.count)}
+
+    def restore(self, arrays: dict[str, np.ndarray]) -> None:
+        count = int(arrays.get("count", -1))
+        if count < 0:
+            raise ValueError("frame store: no valid 'count'")
+        _restore(self, arrays, self._ARRAYS, self.capacity, count, "frame store")
+        self.count = count
+
 
 class TransitionRing:
     """The newest `capacity` transitions (s, a, r, s', terminated, truncated, steps)."""
@@ -93,10 +130,21 @@ class TransitionRing:
     def __len__(self) -> int:
         return min(self.added, self.capacity)
 
+    _ARRAYS = ("obs", "next_obs", "oldest", "action", "reward", "terminated", "truncated", "steps")
+
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.obs, self.next_obs, self.oldest, self.action, self.reward,
-                                      self.terminated, self.truncated, self.steps))
+        return sum(getattr(self, name).nbytes for name in self._ARRAYS)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {**{name: getattr(self, name)[: len(self)] for name in self._ARRAYS}, "added": np.array(self.added)}
+
+    def restore(self, arrays: dict[str, np.ndarray], what: str) -> None:
+        added = int(arrays.get("added", -1))
+        if added < 0:
+            raise ValueError(f"{what}: no valid 'added'")
+        _restore(self, arrays, self._ARRAYS, self.capacity, added, what)
+        self.added = added
 
 
 @dataclass
@@ -165,10 +213,41 @@ class Replay:
                      next_frames=t(nf), next_state=t(ns), terminated=col(ring.terminated[j]),
                      truncated=col(ring.truncated[j]), steps=col(ring.steps[j]))
 
+    def _parts(self) -> dict[str, FrameStore | TransitionRing]:
+        parts: dict[str, FrameStore | TransitionRing] = {"store": self.store}
+        parts.update({f"sub{k}": ring for k, ring in enumerate(self.sub)})
+        if self.master is not None:
+            parts["master"] = self.master
+        return parts
+
     @property
     def nbytes(self) -> int:
-        rings = self.sub + ([self.master] if self.master else [])
-        return self.store.nbytes + sum(r.nbytes for r in rings)
+        return sum(part.nbytes for part in self._parts().values())
+
+    @property
+    def transitions(self) -> int:
+        return sum(len(ring) for ring in self.sub)
+
+    def save(self, path: Path) -> None:
+        """Every stored slot, uncompressed (depth frames compress poorly enough
+        that the time is not worth it at a checkpoint)."""
+        np.savez(path, **{f"{name}.{key}": a for name, part in self._parts().items()
+                          for key, a in part.arrays().items()})
+
+    def load(self, path: Path) -> None:
+        """Fill this (empty) replay from `save`'s file; ValueError, saying what
+        does not fit, for a file of another configuration or a damaged one."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                saved = {key: z[key] for key in z.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise ValueError(f"{path} is unreadable: {e}") from None
+        for name, part in self._parts().items():
+            arrays = {key.split(".", 1)[1]: a for key, a in saved.items() if key.startswith(name + ".")}
+            if isinstance(part, FrameStore):
+                part.restore(arrays)
+            else:
+                part.restore(arrays, f"{name} ring")
 
     def describe(self) -> str:
         mb = self.nbytes / 2 ** 20

@@ -34,7 +34,8 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
     algo = HTARADrQ(cfg, seed)
     if resume:
         state = algo.load(out)
-        log(f"resumed {checkpoint.resolve(out)} at step {algo.counters.env_steps}")
+        log(f"resumed {checkpoint.resolve(out)} at step {algo.counters.env_steps}, "
+            f"replay of {algo.replay.transitions} transitions")
     elif (out / "checkpoints" / "latest").exists():
         raise checkpoint.CheckpointError(f"{out} already holds a run: pass --resume or another --out")
     else:

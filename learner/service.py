@@ -78,7 +78,7 @@ class Learner:
         if opts.resume:
             self.algo.load(out)
             log(f"resumed {checkpoint.resolve(out)} at step {self.algo.counters.env_steps}, "
-                f"weights v{self.algo.counters.version}")
+                f"weights v{self.algo.counters.version}, replay of {self.algo.replay.transitions} transitions")
         else:
             out.mkdir(parents=True, exist_ok=True)
             (out / "config.json").write_text(cfg.to_json())
@@ -87,11 +87,13 @@ class Learner:
         log(self.algo.replay.describe())
         self.keys = P.Keys(opts.run)
         self.ingest = Ingest(self.algo.replay, cfg.effective_m, opts.max_policy_lag)
-        # The limiter counts from this process's start: a resumed learner has an
-        # empty replay and refills `seed_steps` transitions (with the policy)
-        # before it updates again, as a fresh one does with random actions.
+        # The limiter counts from this process's start. A learner resumed with
+        # its replay updates at once; one whose checkpoint had none (older
+        # navctl) refills `seed_steps` transitions (with the policy) first, as a
+        # fresh one does with random actions.
+        refill = 0 if self.algo.replay.transitions else cfg.seed_steps
         self.limiter = RateLimiter(None if opts.free_running else 1.0 / cfg.update_every,
-                                   min_inserts=cfg.seed_steps, slack=opts.slack)
+                                   min_inserts=refill, slack=opts.slack)
         c = self.algo.counters
         self.start_sub, self.start_steps = np.array(c.sub_updates), c.env_steps
         self.inbox: queue.Queue[P.Experience] = queue.Queue(opts.queue_batches)

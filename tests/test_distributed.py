@@ -154,8 +154,8 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
     meet; `status --json` shows both; a late session gets weights at once;
     10,000 malformed payloads on each learner key are rejected and counted; a killed actor is
     restarted; the learner stops with a checkpoint on SIGINT and a resumed
-    learner continues counters and weight versions while the same actors
-    reconnect; SIGTERM stops the supervisor and every actor."""
+    learner continues counters, weight versions and its replay while the same
+    actors reconnect; SIGTERM stops the supervisor and every actor."""
     endpoint, out, run = free_tcp_endpoint(), tmp_path / "run", "itest"
     learner_cmd = [NAVCTL, "learner", "up", "--run", run, "--env", "open", "--out", str(out), "--listen", endpoint,
                    "--steps", "1000000", "--publish-every", "5", "--set", "seed_steps=100", *TINY_SETS]
@@ -224,7 +224,10 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
         assert bus.status.version >= before["version"]
         assert bus.stats["t-0"].restarts == 1 and bus.stats["t-1"].restarts == 0  # reconnected, not restarted
         learner.send_signal(signal.SIGINT)
-        assert learner.wait(timeout=120) == 0
+        log, err = learner.communicate(timeout=120)
+        assert learner.returncode == 0, err[-2000:]
+        restored = int(log.split("replay of ")[1].split()[0])
+        assert restored > 0, "the replay came back with the checkpoint"
         after = checkpoint.read_state(out)["state"]["counters"]
         assert after["env_steps"] > before["env_steps"] and after["version"] >= before["version"]
         # SIGTERM: the supervisor stops every actor and exits

@@ -65,6 +65,19 @@ def test_checkpoint_resume_keeps_counters_and_outputs(tmp_path):
     restored = HTARADrQ(cfg, seed=123)
     restored.load(run)
     assert restored.counters == trained.counters
+    # the replay comes back whole, and only the newest checkpoint carries it
+    parts = [(trained.replay.store, restored.replay.store)] + list(zip(trained.replay.sub, restored.replay.sub)) \
+        + [(trained.replay.master, restored.replay.master)]
+    for a, b in parts:
+        for key, value in a.arrays().items():
+            np.testing.assert_array_equal(value, b.arrays()[key], err_msg=key)
+    assert restored.replay.transitions == trained.replay.transitions > 100
+    rng = np.random.default_rng(0)
+    batch_a = trained.replay.sample(trained.replay.sub[0], 8, rng)
+    batch_b = restored.replay.sample(restored.replay.sub[0], 8, np.random.default_rng(0))
+    torch.testing.assert_close(batch_a.next_frames, batch_b.next_frames)
+    with_replay = sorted(p.parent.name for p in (run / "checkpoints").glob("step_*/replay.npz"))
+    assert with_replay == [checkpoint.resolve(run).name] and len(list((run / "checkpoints").glob("step_*"))) > 1
     g = torch.Generator().manual_seed(0)
     frames = torch.randint(0, 256, (4, 4, 16, 24), dtype=torch.uint8, generator=g)
     state = torch.rand(4, 3, generator=g)
@@ -102,6 +115,20 @@ def test_bad_checkpoints_are_refused_with_a_reason(tmp_path):
     data = (ck / "networks.safetensors").read_bytes()
     (ck / "networks.safetensors").write_bytes(data[: len(data) // 2])
     with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
+        HTARADrQ(quick("drq")).load(bad)
+    replay = (ck / "replay.npz").read_bytes()
+    (ck / "networks.safetensors").write_bytes(data)
+    (ck / "replay.npz").write_bytes(replay[: len(replay) // 2])
+    with pytest.raises(checkpoint.CheckpointError, match="replay: .*unreadable.*delete .*replay.npz"):
+        HTARADrQ(quick("drq")).load(bad)
+    np.savez(ck / "replay.npz", **{k: v for k, v in np.load(run / "checkpoints" / ck.name / "replay.npz").items()
+                                   if k != "sub0.reward"})
+    with pytest.raises(checkpoint.CheckpointError, match="sub0 ring: no 'reward' array"):
+        HTARADrQ(quick("drq")).load(bad)
+    other = tmp_path / "other"   # a replay of 16x32 frames in a 16x24 run
+    train_serial(quick("drq", total_steps=120, width=32), "open", other, seed=0, log=quiet)
+    shutil.copy(checkpoint.resolve(other) / "replay.npz", ck / "replay.npz")
+    with pytest.raises(checkpoint.CheckpointError, match="'frames' is uint8.*needs uint8"):
         HTARADrQ(quick("drq")).load(bad)
     (ck / "state.json").write_text("{not json")
     with pytest.raises(checkpoint.CheckpointError, match="unreadable"):
@@ -183,5 +210,5 @@ def test_sigint_checkpoints_and_resume_continues(tmp_path):
     proc = subprocess.run([NAVCTL, "train", "--serial", "--resume", "--out", str(run), "--steps", str(steps + 50)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert f"at step {steps}" in proc.stdout
+    assert f"at step {steps}" in proc.stdout and "replay of 0 transitions" not in proc.stdout
     assert checkpoint.read_state(run)["state"]["counters"]["env_steps"] >= steps + 50
