@@ -732,6 +732,23 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
         raise typer.Exit(1)
 
 
+@experiment_app.command("ship")
+def experiment_ship(name: str = typer.Option(..., "--run", help="a single-scene training run, e.g. htaradrq-B-s0"),
+                    out: Path = typer.Option(..., "--out", "-o", help="the model folder, e.g. models/htaradrq-B-cpu"),
+                    root: Path = ExpRootOpt,
+                    candidates: int = typer.Option(5, min=1, help="newest checkpoints to choose from"),
+                    episodes: int = typer.Option(100, min=1, help="validation and test episodes")) -> None:
+    """Pick a run's best recent checkpoint on validation episodes (never the
+    test's), export it policy-only, test it and write EVAL.json beside it."""
+    from navctl.common.checkpoint import CheckpointError
+    from navctl.experiment import ship
+
+    try:
+        ship(root, name, out, candidates, episodes, typer.echo)
+    except (ValueError, CheckpointError) as e:
+        _fail(str(e))
+
+
 @experiment_app.command("report")
 def experiment_report(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                       out: Path = typer.Option(Path("docs/results/paper"), "--out", "-o")) -> None:

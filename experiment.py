@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import shutil
 import signal
 import subprocess
 import sys
@@ -217,6 +218,58 @@ def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, job
     for w in workers:
         w.join()
     return not failed.is_set() and pending.empty()
+
+
+# ---------------------------------------------------------------------------
+# shipping a policy: model selection on episodes of its own
+
+VALIDATION_SEED = 5_000_000  # apart from the test (seeds 0..), evaluations (10,000,000..) and training (random)
+
+
+def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = TEST_EPISODES, log=print) -> dict:
+    """The policy of run `name` that goes into models/: the best of its newest
+    `candidates` checkpoints on `episodes` validation episodes (so the choice
+    never sees the test), exported policy-only to `out`, then tested on the
+    protocol's test episodes (seed 0) with the figure in `out/EVAL.json`."""
+    from navctl.common import checkpoint
+    from navctl.common.agent import AgentPolicy
+    from navctl.common.baselines import run_episodes
+    from navctl.common.env import UAVNavEnv
+
+    spec = next((r for r in protocol() if r.name == name), None)
+    if spec is None or not spec.trains or "," in spec.env:
+        raise ValueError(f"{name!r} is not a single-scene training run of the protocol")
+    cks = sorted((root / name / "checkpoints").glob("step_*"))[-candidates:]
+    if not cks:
+        raise ValueError(f"{root / name} has no checkpoints")
+    if out.exists() and any(out.iterdir()):
+        if not (out / "EVAL.json").is_file():
+            raise ValueError(f"{out} holds something other than a shipped model: choose another --out")
+        shutil.rmtree(out / "checkpoints", ignore_errors=True)  # replacing a shipped model
+    cfg = checkpoint.config_of(cks[-1])
+    env = UAVNavEnv(spec.env, height=cfg.height, width=cfg.width)
+
+    def fly(ck: Path, seed: int):
+        return run_episodes(env, AgentPolicy(checkpoint.load_agent(ck, seed=seed)), episodes, seed)
+
+    validation = {}
+    for ck in cks:
+        r = fly(ck, VALIDATION_SEED)
+        validation[ck.name] = r.success_rate
+        log(f"{name} {ck.name}: {r.success_rate:.0%} on {episodes} validation episodes")
+    best = max(cks, key=lambda ck: (validation[ck.name], ck.name))  # ties: the newer
+    shipped = checkpoint.save_policy(best, out)
+    test = fly(out, 0)
+    env.close()
+    steps = int(checkpoint.read_state(best)["step"])
+    doc = {"algo": spec.algo, "env": spec.env, "seed": spec.seed, "layout_seed": 0, **test.to_dict(),
+           "trained": f"navctl experiment run --only {name} (distributed, cpu preset), {steps:,} env steps",
+           "selected": {"from": str(best), "validation_seed": VALIDATION_SEED, "validation_success": validation},
+           "command": f"navctl eval --checkpoint {out} --env {spec.env} --episodes {episodes} --seed 0"}
+    doc.pop("outcomes", None)
+    (out / "EVAL.json").write_text(json.dumps(doc, indent=2) + "\n")
+    log(f"{name}: shipped {best.name} as {shipped}: {test.success_rate:.0%} on the {episodes} test episodes")
+    return doc
 
 
 # ---------------------------------------------------------------------------

@@ -77,7 +77,8 @@ def save(run: Path, step: int, modules: dict[str, torch.nn.Module],
         t, meta = _flatten_optim(name, opt)
         opt_tensors.update(t)
         opt_meta[name] = meta
-    save_file(opt_tensors, str(tmp / "optim.safetensors"))
+    if optimizers:  # a policy-only checkpoint has none
+        save_file(opt_tensors, str(tmp / "optim.safetensors"))
     doc = {"format": FORMAT, "step": step, "algo": cfg.algo.name, "config": cfg.to_dict(),
            "optim": opt_meta, "state": state}
     (tmp / "state.json").write_text(json.dumps(doc, indent=1))

@@ -52,6 +52,21 @@ def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_test
     retested = json.loads((root / "sac-B-s0" / "test-B.json").read_text())["checkpoint"]
     assert retested != test["checkpoint"], "a larger budget makes the old test stale"
     navctl("experiment", "report", "--root", str(root), "--budget", str(first + 300), "--out", str(tmp_path / "r"))
+    # ship: the best of the newest checkpoints on validation episodes, exported and tested
+    model = tmp_path / "models" / "sac-B"
+    navctl("experiment", "ship", "--root", str(root), "--run", "sac-B-s0", "--out", str(model), "--candidates", "2",
+           "--episodes", "3")
+    record = json.loads((model / "EVAL.json").read_text())
+    assert record["algo"] == "sac" and record["env"] == "B" and record["episodes"] == 3
+    assert len(record["selected"]["validation_success"]) == 2 and record["selected"]["validation_seed"] != 0
+    assert sorted(f.name for f in model.rglob("*") if f.is_file()) == ["EVAL.json", "latest", "networks.safetensors",
+                                                                        "state.json"]  # policy only
+    retest = json.loads(navctl("eval", "-c", str(model), "--env", "B", "--episodes", "3", "--seed", "0",
+                               "--json").stdout)
+    assert retest["success_rate"] == record["success_rate"], "EVAL.json is what navctl eval measures"
+    refused = navctl("experiment", "ship", "--root", str(root), "--run", "sac-B-s0", "--out", str(tmp_path),
+                     check=False)                                             # never over a folder of other things
+    assert refused.returncode == 2 and "other than a shipped model" in refused.stderr and (root / "sac-B-s0").is_dir()
     text = (tmp_path / "r" / "report.md").read_text()
     assert "| sac | - (37) | " in text or "| sac | - (37) |" in text     # no crash on A: not trained there
     assert (tmp_path / "r" / "outcomes.png").stat().st_size > 1000
