@@ -184,6 +184,26 @@ def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resum
     return cfg
 
 
+def _scenes_and_seed(out: Path, resume: bool, env: Optional[str], seed: Optional[int]) -> tuple[str, int]:
+    """What a run flies and its seed: the options (default A, 0), or on
+    --resume the run's own from its run.json. A resumed run keeps them: an
+    --env or --seed that differs is refused (a B run resumed on A would go on
+    learning A under B's name)."""
+    if not resume:
+        return env or "A", 0 if seed is None else seed
+    meta_file = out / "run.json"
+    try:
+        meta = json.loads(meta_file.read_text())
+        saved_env, saved_seed = str(meta["env"]), int(meta["seed"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        _fail(f"--resume needs the run's scenes and seed from {meta_file}: {e}")
+    if env is not None and _envs(env) != _envs(saved_env):
+        _fail(f"{out} trains on {saved_env}: --resume keeps its scenes (--env {env} refused)")
+    if seed is not None and seed != saved_seed:
+        _fail(f"{out} has seed {saved_seed}: --resume keeps it (--seed {seed} refused)")
+    return saved_env, saved_seed
+
+
 def _envs(env: str) -> list[str]:
     """The scenes of a comma list, checked here so a bad name fails before any work."""
     from navctl.common.scenes import scene_spec
@@ -212,10 +232,12 @@ SetOpt = typer.Option([], "--set", help="override a config field: key=value or n
 
 @app.command()
 def train(algo: str = AlgoOpt,
-          env: str = typer.Option("A", "--env", "-e", help="scene(s): A, B, C, open; A,B,C spreads actors"),
+          env: Optional[str] = typer.Option(None, "--env", "-e", help="scene(s): A, B, C, open; A,B,C spreads "
+                                            "actors (default A; on --resume the run's own)"),
           preset: str = typer.Option("cpu", help="cpu or paper"),
           steps: Optional[int] = typer.Option(None, help="env steps (default: the preset's)"),
-          seed: int = typer.Option(0), out: Path = typer.Option(..., "--out", "-o"),
+          seed: Optional[int] = typer.Option(None, help="default 0; on --resume the run's own"),
+          out: Path = typer.Option(..., "--out", "-o"),
           resume: bool = typer.Option(False, help="continue the run in --out from its last checkpoint"),
           actors: int = typer.Option(2, "--actors", min=1, help="actor processes on this machine"),
           serial: bool = typer.Option(False, "--serial", help="Algorithm 1 in this one process, no bus"),
@@ -227,6 +249,7 @@ def train(algo: str = AlgoOpt,
     loopback Zenoh bus (no router), or with --serial the one-process loop."""
     from navctl.common import checkpoint
 
+    env, seed = _scenes_and_seed(out, resume, env, seed)
     envs = _envs(env)
     cfg = _config(algo, preset, steps, sets, resume, out)
     stop = _stop_on_signals()

@@ -211,4 +211,9 @@ def test_sigint_checkpoints_and_resume_continues(tmp_path):
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert f"at step {steps}" in proc.stdout and "replay of 0 transitions" not in proc.stdout
+    assert "train sac on open" in proc.stdout, "a resumed run flies its own scene, not the default"
     assert checkpoint.read_state(run)["state"]["counters"]["env_steps"] >= steps + 50
+    for flag, value, says in (("--env", "A", "trains on open"), ("--seed", "3", "has seed 0")):
+        refused = subprocess.run([NAVCTL, "train", "--serial", "--resume", "--out", str(run), flag, value],
+                                 capture_output=True, text=True, timeout=120)
+        assert refused.returncode == 2 and says in refused.stderr, refused.stderr
