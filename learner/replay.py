@@ -34,24 +34,40 @@ from navctl.common.networks import STATE_DIM
 REPLAY_FILE = "replay.npz"
 
 
-def _restore(target: object, arrays: dict[str, np.ndarray], names: tuple[str, ...], capacity: int,
-             count: int, what: str) -> None:
-    """Copy saved arrays (the first min(count, capacity) slots) into `target`'s,
-    refusing a missing key, another dtype or element shape, or a wrong length."""
-    n = min(count, capacity)
-    for name in names:
-        mine = getattr(target, name)
-        saved = arrays.get(name)
-        if saved is None:
-            raise ValueError(f"{what}: no {name!r} array")
-        if saved.dtype != mine.dtype or saved.shape != (n, *mine.shape[1:]):
-            raise ValueError(f"{what}: {name!r} is {saved.dtype}{list(saved.shape)}, this configuration "
-                             f"needs {mine.dtype}{[n, *mine.shape[1:]]}")
-    for name in names:
-        getattr(target, name)[:n] = arrays[name]
+class _Saved:
+    """Save/restore of a store or ring: its `_ARRAYS` (first min(counter,
+    capacity) slots) and its `_COUNTER` (items ever added)."""
+
+    _ARRAYS: tuple[str, ...] = ()
+    _COUNTER = ""
+    capacity: int
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        count = getattr(self, self._COUNTER)
+        n = min(count, self.capacity)
+        return {**{name: getattr(self, name)[:n] for name in self._ARRAYS}, self._COUNTER: np.array(count)}
+
+    def restore(self, arrays: dict[str, np.ndarray], what: str) -> None:
+        """Refuses a missing key, another dtype or element shape, or a wrong length."""
+        count = int(arrays.get(self._COUNTER, -1))
+        if count < 0:
+            raise ValueError(f"{what}: no valid {self._COUNTER!r}")
+        n = min(count, self.capacity)
+        for name in self._ARRAYS:
+            mine, saved = getattr(self, name), arrays.get(name)
+            if saved is None:
+                raise ValueError(f"{what}: no {name!r} array")
+            if saved.dtype != mine.dtype or saved.shape != (n, *mine.shape[1:]):
+                raise ValueError(f"{what}: {name!r} is {saved.dtype}{list(saved.shape)}, this configuration "
+                                 f"needs {mine.dtype}{[n, *mine.shape[1:]]}")
+        for name in self._ARRAYS:
+            getattr(self, name)[:n] = arrays[name]
+        setattr(self, self._COUNTER, count)
 
 
-class FrameStore:
+class FrameStore(_Saved):
+    _ARRAYS, _COUNTER = ("frames", "states", "prev"), "count"
+
     def __init__(self, capacity: int, height: int, width: int):
         self.capacity = capacity
         self.frames = np.zeros((capacity, height, width), np.uint8)
@@ -90,21 +106,8 @@ class FrameStore:
     def nbytes(self) -> int:
         return self.frames.nbytes + self.states.nbytes + self.prev.nbytes
 
-    _ARRAYS = ("frames", "states", "prev")
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        n = min(self.count, self.capacity)
-        return {**{name: getattr(self, name)[:n] for name in self._ARRAYS}, "count": np.array(self.count)}
-
-    def restore(self, arrays: dict[str, np.ndarray]) -> None:
-        count = int(arrays.get("count", -1))
-        if count < 0:
-            raise ValueError("frame store: no valid 'count'")
-        _restore(self, arrays, self._ARRAYS, self.capacity, count, "frame store")
-        self.count = count
-
-
-class TransitionRing:
+class TransitionRing(_Saved):
     """The newest `capacity` transitions (s, a, r, s', terminated, truncated, steps)."""
 
     def __init__(self, capacity: int, discrete: bool):
@@ -131,20 +134,11 @@ class TransitionRing:
         return min(self.added, self.capacity)
 
     _ARRAYS = ("obs", "next_obs", "oldest", "action", "reward", "terminated", "truncated", "steps")
+    _COUNTER = "added"
 
     @property
     def nbytes(self) -> int:
         return sum(getattr(self, name).nbytes for name in self._ARRAYS)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {**{name: getattr(self, name)[: len(self)] for name in self._ARRAYS}, "added": np.array(self.added)}
-
-    def restore(self, arrays: dict[str, np.ndarray], what: str) -> None:
-        added = int(arrays.get("added", -1))
-        if added < 0:
-            raise ValueError(f"{what}: no valid 'added'")
-        _restore(self, arrays, self._ARRAYS, self.capacity, added, what)
-        self.added = added
 
 
 @dataclass
@@ -244,10 +238,7 @@ class Replay:
             raise ValueError(f"{path} is unreadable: {e}") from None
         for name, part in self._parts().items():
             arrays = {key.split(".", 1)[1]: a for key, a in saved.items() if key.startswith(name + ".")}
-            if isinstance(part, FrameStore):
-                part.restore(arrays)
-            else:
-                part.restore(arrays, f"{name} ring")
+            part.restore(arrays, name if name == "store" else f"{name} ring")
 
     def describe(self) -> str:
         mb = self.nbytes / 2 ** 20
