@@ -18,7 +18,7 @@ SHIPPED = sorted(p.name for p in MODELS.iterdir() if p.is_dir())
 
 
 def test_the_shipped_models_are_the_expected_ones():
-    assert "htaradrq-A-cpu" in SHIPPED
+    assert {"htaradrq-A-cpu", "htaradrq-B-cpu", "htaradrq-C-cpu"} <= set(SHIPPED)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
