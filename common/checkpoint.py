@@ -154,7 +154,15 @@ def load(path: Path, modules: dict[str, torch.nn.Module], optimizers: dict[str, 
 
 def load_agent(path: Path, seed: int = 0, device: str = "cpu") -> Agent:
     """The acting networks of a checkpoint (sub-policies' trunk + actor, the
-    master) as an Agent, without replay or optimisers: for eval and the pilot."""
+    master) as an Agent, without replay or optimisers: for eval and the pilot.
+
+    On the CPU it sets this process to one torch thread: acting is one
+    observation at a time, which a second thread never speeds up, and beside
+    other busy processes torch's spinning threads cost far more (5 episodes of
+    C next to a training run on 2 cores: 27-33 s with 2 threads, 0.5-0.7 s
+    with 1)."""
+    if device == "cpu":
+        torch.set_num_threads(1)
     agent = Agent.fresh(config_of(path), seed=seed, device=device)
     load(path, agent.modules(), {}, agent.cfg)
     return agent

@@ -35,3 +35,16 @@ def test_a_shipped_model_beats_greedy_on_its_scene(name, make_env):
     greedy = run_episodes(env, make_baseline("greedy", env), 10, seed=0)
     assert learned.success_rate >= greedy.success_rate + 0.4, (learned, greedy)
     assert learned.success_rate >= 0.8
+
+
+def test_loading_a_policy_leaves_the_process_on_one_torch_thread():
+    """Acting beside other busy processes with several torch threads was ~50x
+    slower (see `checkpoint.load_agent`); a fresh process (not this one, whose
+    conftest already chose one thread) starts with torch's default."""
+    import subprocess
+    import sys
+
+    code = ("import torch; torch.set_num_threads(2); from navctl.common import checkpoint; "
+            f"checkpoint.load_agent({str(MODELS / 'htaradrq-A-cpu')!r}); print(torch.get_num_threads())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split()[-1] == "1"
