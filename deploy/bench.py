@@ -54,10 +54,8 @@ def _policy(folder: Path, name: str) -> tuple[Path, Path]:
 
 
 def inference(run: Path, onnx: Path, steps: int) -> dict[str, dict]:
-    """Per-decision time of each runtime (one thread, as on a small computer)."""
-    import torch
-
-    torch.set_num_threads(1)
+    """Per-decision time of each runtime (one thread, as on a small computer:
+    `load_agent` sets it for torch, `OnnxAgent` for onnxruntime)."""
     out = {}
     for runtime, agent in (("torch", checkpoint.load_agent(run)), ("onnx", OnnxAgent(onnx))):
         rng = np.random.default_rng(0)

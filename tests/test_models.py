@@ -40,7 +40,7 @@ def test_a_shipped_model_beats_greedy_on_its_scene(name, make_env):
 def test_loading_a_policy_leaves_the_process_on_one_torch_thread():
     """Acting beside other busy processes with several torch threads was ~50x
     slower (see `checkpoint.load_agent`); a fresh process (not this one, whose
-    conftest already chose one thread) starts with torch's default."""
+    conftest already chose one thread) set to two beforehand."""
     import subprocess
     import sys
 
