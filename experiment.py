@@ -291,9 +291,12 @@ def _mean(values: list[float]) -> float | None:
     return sum(values) / len(values) if values else None
 
 
-def _cell(ours: float | None, paper: float | None, percent: bool) -> str:
+def _cell(ours: tuple[float | None, int, int], paper: float | None, percent: bool) -> str:
+    """`ours` is (mean, seeds tested, seeds planned): a mean over fewer seeds
+    than the protocol's says so, so a one-seed figure never reads as three."""
+    mean, done, planned = ours
     fmt = (lambda v: f"{100 * v:.0f} %") if percent else (lambda v: f"{v:.1f}")
-    mine = "-" if ours is None else fmt(ours)
+    mine = "-" if mean is None else fmt(mean) + (f" [{done} of {planned} seeds]" if done < planned else "")
     return mine if paper is None else f"{mine} ({paper}{' %' if percent else ''})"
 
 
@@ -361,10 +364,10 @@ def report(root: Path, out: Path, budget: int) -> dict:
         lines += ["![outcomes](outcomes.png)", ""]
     lines += _attention(root, out, tests)
 
-    def mean_of(algo: str, scene: str, key: str, group: str = "main") -> float | None:
-        vals = [tests[r.name][(scene, 0)][key] for r in runs if r.algo == algo and r.env == scene
-                and r.group in (group, *compared) and (scene, 0) in tests[r.name]]
-        return _mean([v for v in vals if v is not None])
+    def mean_of(algo: str, scene: str, key: str, group: str = "main") -> tuple[float | None, int, int]:
+        planned = [r for r in runs if r.algo == algo and r.env == scene and r.group in (group, *compared)]
+        vals = [tests[r.name][(scene, 0)][key] for r in planned if (scene, 0) in tests[r.name]]
+        return _mean([v for v in vals if v is not None]), len(vals), len(planned)
 
     lines += ["## Table II: flight steps of collision episodes", "", "| algorithm | A | B | C |", "|---|---|---|---|"]
     for algo in BASELINES + ALGOS:

@@ -93,7 +93,8 @@ def test_report_draws_attention_and_fills_tables_from_tested_runs(tmp_path):
            str(tmp_path / "r"))
     text = (tmp_path / "r" / "report.md").read_text()
     success = json.loads((run / "test-A.json").read_text())["success_rate"]
-    assert f"| ✓ | ✓ | ✓ | ✓ | {100 * success:.0f} % (87 %) |" in text
+    # one of htaradrq's three seeds on A: the cell says so
+    assert f"| ✓ | ✓ | ✓ | ✓ | {100 * success:.0f} % [1 of 3 seeds] (87 %) |" in text
     for moment in ("straight", "turn", "near"):
         assert (tmp_path / "r" / f"attention-A-{moment}.png").stat().st_size > 1000
     assert "htaradrq-A-s0" in text.split("Not finished")[1], "its unseen-layout tests are still missing"
