@@ -487,7 +487,9 @@ def _report(doc: dict, as_json: bool, out: Optional[Path]) -> None:
         typer.echo(f"{doc['env']} {name}: {doc['episodes']} episodes  success {doc['success_rate']:.0%}  "
                    f"collision {doc['collision_rate']:.0%}  timeout {doc['timeout_rate']:.0%}  "
                    f"mean return {doc['mean_return']:+.2f}  mean steps {doc['mean_steps']:.1f}  "
-                   f"steps to crash {'-' if crash is None else f'{crash:.1f}'}")
+                   f"steps to crash {'-' if crash is None else f'{crash:.1f}'}"
+                   + (f"  crashes out of the camera's view {doc['crashes_out_of_view']}"
+                      if doc.get("crash_bearings_deg") else ""))
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(doc, indent=2) + "\n")

@@ -143,6 +143,10 @@ class EvalResult:
     mean_return: float
     mean_steps: float
     outcomes: list[str] = field(repr=False)
+    # per crash, degrees from the heading to the obstacle touched (+ = left), and how many of
+    # those lay outside the camera's horizontal view: a crash the policy could not see coming
+    crash_bearings_deg: list[float] = field(default_factory=list, repr=False)
+    crashes_out_of_view: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -156,7 +160,7 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -
     policies evaluated with the same seed meet the same starts and goals."""
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
-    outcomes, returns, steps = [], [], []
+    outcomes, returns, steps, bearings = [], [], [], []
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
         policy.reset()
@@ -166,6 +170,8 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -
             total += reward
             done = terminated or truncated
         outcomes.append(info["outcome"])
+        if info.get("obstacle_bearing") is not None:
+            bearings.append(round(math.degrees(info["obstacle_bearing"]), 1))
         returns.append(total)
         steps.append(info["step"])
     crash_steps = [s for o, s in zip(outcomes, steps) if o == "crash"]
@@ -174,4 +180,5 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -
                       timeout_rate=rate["timeout"],
                       mean_collision_steps=float(np.mean(crash_steps)) if crash_steps else None,
                       mean_return=float(np.mean(returns)), mean_steps=float(np.mean(steps)),
-                      outcomes=outcomes)
+                      outcomes=outcomes, crash_bearings_deg=bearings,
+                      crashes_out_of_view=sum(abs(b) > env.cfg.hfov_deg / 2 for b in bearings))

@@ -21,7 +21,8 @@ clipped; NaN/inf or a wrong shape raise ValueError.
 Reward: Eq. 7 exactly: -1 on a crash, -1 on timeout, +1 on arrival within the
 arrival radius, else d_pre - d_cur in metres. Crash and arrival terminate;
 timeout truncates. ``info["outcome"]`` says which ("crash", "arrival",
-"timeout" or "running") beside position, yaw, distance and step.
+"timeout" or "running") beside position, yaw, distance and step; a crash adds
+``obstacle_bearing``, the bearing (rad, + left) of the obstacle it touched.
 """
 
 from __future__ import annotations
@@ -198,8 +199,11 @@ class UAVNavEnv(gym.Env):
         return {"depth": depth[None], "state": state}
 
     def _info(self, outcome: str) -> dict[str, Any]:
-        return {"outcome": outcome, "position": (self.x, self.y), "yaw": self.yaw,
+        info = {"outcome": outcome, "position": (self.x, self.y), "yaw": self.yaw,
                 "distance": self._distance(), "step": self.steps, "goal": self.goal}
+        if outcome == "crash":  # where the touched obstacle was: ahead, or beside, out of the camera's view
+            info["obstacle_bearing"] = self.world.obstacle_bearing(self.x, self.y, self.yaw)
+        return info
 
     def _sample_point(self) -> tuple[float, float]:
         j, i = self.free_cells[self.np_random.integers(len(self.free_cells))]

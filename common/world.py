@@ -146,6 +146,19 @@ class World:
             p.resetBasePositionAndOrientation(body, PARKED, (0, 0, 0, 1), physicsClientId=c)
         return hit
 
+    def obstacle_bearing(self, x: float, y: float, yaw: float, within: float = 1.0) -> float | None:
+        """Bearing (rad from the heading, + = left) of the obstacle point nearest
+        a UAV at (x, y), None when nothing is `within` metres. At a crash it
+        says what was touched: ahead, inside the camera's view, or beside it,
+        where the camera could not see it."""
+        c, body = self._cid, self._uav
+        p.resetBasePositionAndOrientation(body, (x, y, self.altitude), (0, 0, 0, 1), physicsClientId=c)
+        points = [q for b in self._bodies for q in p.getClosestPoints(body, b, within, physicsClientId=c)]
+        if not points:
+            return None
+        bx, by = min(points, key=lambda q: q[8])[6][:2]
+        return math.remainder(math.atan2(by - y, bx - x) - yaw, math.tau)
+
     def ray_free(self, x: float, y: float, yaw: float, length: float) -> bool:
         """True when three rays (centre and both flanks at the UAV's radius) run
         `length` metres ahead at flight altitude without a hit."""

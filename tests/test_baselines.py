@@ -35,6 +35,8 @@ def test_run_episodes_counts_outcomes(make_env):
     crashed = result.outcomes.count("crash")
     assert result.collision_rate == crashed / 8
     assert (result.mean_collision_steps is None) == (crashed == 0)
+    assert len(result.crash_bearings_deg) == crashed    # where each crash touched, from the heading
+    assert result.crashes_out_of_view == sum(abs(b) > env.cfg.hfov_deg / 2 for b in result.crash_bearings_deg)
     assert np.isfinite(result.mean_return)
 
 

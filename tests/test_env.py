@@ -113,6 +113,19 @@ def test_thin_pole_is_never_skipped(make_env, offset, crashes):
         assert info["step"] == first_sample_past(3.0 - math.sqrt((0.25 + 0.02) ** 2 - offset ** 2))
 
 
+@pytest.mark.parametrize("offset,bearing", [(0.0, 0.0), (0.26, 90.0), (-0.26, -90.0)])
+def test_a_crash_says_where_the_touched_obstacle_was(make_env, offset, bearing):
+    """A pole on the path is touched ahead; one 0.26 m to the side (inside
+    the UAV's 0.25 m radius plus its own 2 cm) is touched abeam, beside the
+    camera's 90-degree view: left is +, right is -."""
+    env = make_env(custom_scene(Cylinder((2.0, offset, 1.5), 0.02, 3.0)), max_steps=12)
+    env.reset(seed=0, options={"start": (0, 0), "yaw": 0.0, "goal": (-15, 0)})
+    *_, info = fly(env, 0.0)
+    assert info["outcome"] == "crash"
+    assert math.degrees(info["obstacle_bearing"]) == pytest.approx(bearing, abs=15)
+    assert env.world.obstacle_bearing(-5.0, 0.0, 0.0) is None  # nothing within a metre
+
+
 def _turning_path(t: np.ndarray, rate: float, tau: float, speed: float) -> np.ndarray:
     """Positions at times t of a vehicle starting at the origin heading +x
     whose yaw rate steps to `rate` through a first-order lag (fine Euler)."""
