@@ -72,7 +72,7 @@ class PlannerPolicy:
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         env = self.env
         if self.path is None:
-            self.path = self._plan((env.x, env.y), env.goal)
+            self.path = self.plan((env.x, env.y), env.goal)
         d = np.hypot(self.path[:, 0] - env.x, self.path[:, 1] - env.y)
         k = int(np.argmin(d))
         ahead = k + int(self.lookahead / env.cfg.grid_resolution)
@@ -83,7 +83,9 @@ class PlannerPolicy:
             beta = -math.copysign(math.pi, beta)  # a sharp turn: go round the side with room
         return np.clip(np.array([self.gain * beta], np.float32), -1.0, 1.0)
 
-    def _plan(self, start: tuple[float, float], goal: tuple[float, float]) -> np.ndarray:
+    def plan(self, start: tuple[float, float], goal: tuple[float, float]) -> np.ndarray:
+        """The shortest free path (metres, start to goal): also how far an
+        episode must detour from the straight line."""
         env = self.env
         free, xs, ys = env.free_mask, env.grid_x, env.grid_y
 
