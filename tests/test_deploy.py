@@ -594,7 +594,8 @@ def test_sim_vehicle_obeys_an_onnx_pilot_straight_from_the_bus(tmp_path):
         outcome = next(records)
         assert outcome["outcome"] == "arrival", outcome
         assert ground.wait(lambda g: g.command is not None, 5)
-        assert ground.command.policy_version == 60023 and ground.command.attention.shape == (4,)
+        trained_steps = int(checkpoint.read_state(MODEL)["step"])  # the exported policy's version
+        assert ground.command.policy_version == trained_steps and ground.command.attention.shape == (4,)
     finally:
         _stop(pilot, sim)
         ground.close()
