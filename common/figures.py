@@ -76,9 +76,11 @@ def outcome_bars(rows: list[dict], out: Path, title: str) -> None:
         ax.set_ylabel("% of episodes")
         ax.set_title(f"environment {env}")
         ax.grid(axis="y", alpha=0.3)
-    axes[0][0].legend()
+    # one legend under the title, where it cannot hide a bar
+    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="upper center", bbox_to_anchor=(0.5, 0.93), ncol=3,
+               frameon=False)
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.88))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
