@@ -746,13 +746,18 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                    actors: int = typer.Option(2, "--actors", min=1, help="actor processes per run"),
                    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="runs trained at the same time, "
                                             "each logging to ROOT/<name>.log"),
-                   episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene")
+                   episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene"),
+                   hours: Optional[float] = typer.Option(None, min=0.0001, help="wall-clock limit: then every run "
+                                                         "checkpoints and stops, as on Ctrl-C")
                    ) -> None:
     """Train (or resume) each selected run to the budget and write its final
-    tests; Ctrl-C stops every run with a checkpoint, run again to continue."""
-    from navctl.experiment import Launcher, run_all
+    tests; Ctrl-C (or --hours running out) stops every run with a checkpoint,
+    run again to continue."""
+    from navctl.experiment import Launcher, run_all, stop_after
 
     launch = Launcher(actors=actors, episodes=episodes, stop=_stop_on_signals())
+    if hours is not None:
+        stop_after(launch.stop, hours, typer.echo)
     if not run_all(root, _selected(only, group), budget, launch, jobs, typer.echo):
         raise typer.Exit(1)
 

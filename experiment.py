@@ -150,6 +150,20 @@ class Launcher:
                         interrupted = True
 
 
+def stop_after(stop: threading.Event, hours: float, log=print) -> threading.Timer:
+    """Set `stop` once `hours` of wall-clock time have passed: every run then
+    checkpoints and stops as on Ctrl-C, so a batch job with a time limit (or a
+    session on a shared machine) ends with everything resumable."""
+    def expire() -> None:
+        log(f"time limit of {hours:g} h reached: every run checkpoints and stops")
+        stop.set()
+
+    timer = threading.Timer(hours * 3600.0, expire)
+    timer.daemon = True
+    timer.start()
+    return timer
+
+
 def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
             log_file: Path | None = None) -> bool:
     """Train (or resume) to the budget, then the final tests; False if stopped early."""

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import os
 
+import pytest
+
 from navctl.experiment import TABLE_III, protocol
 from test_cli import navctl
 
@@ -100,9 +102,11 @@ def test_report_draws_attention_and_fills_tables_from_tested_runs(tmp_path):
     assert "htaradrq-A-s0" in text.split("Not finished")[1], "its unseen-layout tests are still missing"
 
 
-def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(tmp_path):
-    """SIGINT to `navctl experiment run` alone (not its process group): the
-    training child gets it, checkpoints, and the parent exits 1 saying so."""
+@pytest.mark.parametrize("how", ["sigint", "hours"])
+def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(tmp_path, how):
+    """SIGINT to `navctl experiment run` alone (not its process group), or its
+    `--hours` running out: the training child gets one SIGINT, checkpoints,
+    and the parent exits 1 saying so."""
     import signal
     import subprocess
     import time
@@ -110,21 +114,24 @@ def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(
     from test_cli import NAVCTL
 
     root = tmp_path / "paper"
+    limit = ["--hours", "0.025"] if how == "hours" else []  # 90 s: well after the trainer has started
     proc = subprocess.Popen([NAVCTL, "experiment", "run", "--root", str(root), "--only", "sac-A-s0", "--actors", "1",
-                             "--budget", "1000000"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+                             "--budget", "1000000", *limit], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         metrics = root / "sac-A-s0" / "metrics.jsonl"
         while time.monotonic() < deadline and not (metrics.is_file() and metrics.stat().st_size > 0):
             time.sleep(0.5)
         assert metrics.is_file(), "training never started"
-        os.kill(proc.pid, signal.SIGINT)
-        out, _ = proc.communicate(timeout=120)
+        if how == "sigint":
+            os.kill(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 1, out
     assert "checkpoint at step" in out and "run again to continue" in out
+    assert ("time limit of 0.025 h reached" in out) == (how == "hours"), out
     plan = json.loads(navctl("experiment", "plan", "--root", str(root), "--json").stdout)
     assert next(r for r in plan["runs"] if r["name"] == "sac-A-s0")["steps"] > 0
