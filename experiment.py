@@ -46,6 +46,7 @@ TABLE_III = {
     (True, False, False, True): "augment+hierarchical+averaged",
     (True, True, True, True): "htaradrq",
 }
+ABLATION_SCENES = ("A", "B")
 UNSEEN_LAYOUTS = (1, 2, 3)
 TEST_EPISODES = 100
 
@@ -82,8 +83,9 @@ def protocol() -> list[RunSpec]:
         for algo in ALGOS:
             seeds = (0, 1, 2) if env == "A" and algo in ("htaradrq", "drq") else (0,)
             runs += [RunSpec(f"{algo}-{env}-s{s}", algo, env, s, "main") for s in seeds]
-    runs += [RunSpec(f"{_slug(spec)}-A-s0", spec, "A", 0, "ablation") for spec in TABLE_III.values()
-             if spec not in ALGOS]
+    # Table III's four other rows on A (the minimum) and on B, where DrQ and HTARADrQ part
+    runs += [RunSpec(f"{_slug(spec)}-{env}-s0", spec, env, 0, "ablation") for env in ABLATION_SCENES
+             for spec in TABLE_III.values() if spec not in ALGOS]
     runs.append(RunSpec("htaradrq-ABC-s0", "htaradrq", "A,B,C", 0, "joint"))
     runs += [RunSpec(f"{policy}-{env}", policy, env, 0, "baseline") for policy in BASELINES for env in SCENES]
     return runs

@@ -19,8 +19,10 @@ def test_the_protocol_holds_the_papers_runs():
         for env in "ABC":
             assert f"{algo}-{env}-s0" in runs
     assert {"htaradrq-A-s1", "htaradrq-A-s2", "drq-A-s1", "drq-A-s2"} <= set(runs)
-    ablation = {r.algo for r in runs.values() if r.group == "ablation"} | {"drq", "htaradrq"}
-    assert ablation == set(TABLE_III.values()) and len(TABLE_III) == 6
+    for scene in "AB":  # Table III on A (the paper's minimum) and B
+        ablation = {r.algo for r in runs.values() if r.group == "ablation" and r.env == scene} | {"drq", "htaradrq"}
+        assert ablation == set(TABLE_III.values()) and len(TABLE_III) == 6
+    assert runs["hierarchical-B-s0"].tests == [("B", 0)]
     joint = runs["htaradrq-ABC-s0"]
     assert joint.env == "A,B,C" and [s for s, _ in joint.tests] == ["A", "B", "C"]
     assert runs["htaradrq-A-s0"].tests == [("A", 0), ("A", 1), ("A", 2), ("A", 3)]  # unseen layouts
