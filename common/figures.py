@@ -29,25 +29,40 @@ def env_figure(top: np.ndarray, depth_m: np.ndarray, title: str, out: Path, far:
     plt.close(fig)
 
 
+def seed_spread(runs: list[list[tuple[int, float]]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Several runs' (step, value) curves on one grid -> (steps, mean, min, max).
+
+    Distributed runs evaluate near, not at, the same steps (5,024 in one,
+    5,056 in another, plus one at every resume), so each run is interpolated
+    linearly onto every step any run evaluated at, within the range all cover."""
+    curves, empty = [sorted(r) for r in runs], (np.empty(0),) * 4
+    if not curves or not all(curves):
+        return empty
+    lo, hi = max(c[0][0] for c in curves), min(c[-1][0] for c in curves)
+    steps = np.array(sorted({s for c in curves for s, _ in c if lo <= s <= hi}), dtype=float)
+    if not len(steps):
+        return empty
+    values = np.array([np.interp(steps, [s for s, _ in c], [v for _, v in c]) for c in curves])
+    return steps, values.mean(0), values.min(0), values.max(0)
+
+
 def curves_figure(groups: dict[str, list[list[tuple[int, float]]]], out: Path, ylabel: str, title: str,
                   baselines: dict[str, float] | None = None) -> None:
     """Training curves (paper Fig. 5): per group the mean over its runs, with
-    the min-max spread shaded, on the steps all its runs share; baselines
-    (greedy, say) as dashed horizontal lines."""
+    the min-max spread shaded (`seed_spread`); baselines (greedy, say) as
+    dashed horizontal lines."""
     fig, ax = plt.subplots(figsize=(8, 5))
     for label, value in (baselines or {}).items():
         ax.axhline(value, ls="--", color="grey", lw=1)
         ax.annotate(label, (0, value), xycoords=("axes fraction", "data"), xytext=(4, 3),
                     textcoords="offset points", color="grey")
     for label, runs in sorted(groups.items()):
-        steps = sorted(set.intersection(*(set(s for s, _ in r) for r in runs)))
-        if not steps:
+        steps, mean, low, high = seed_spread(runs)
+        if not len(steps):
             continue
-        values = np.array([[dict(r)[s] for s in steps] for r in runs])
-        mean = values.mean(0)
         ax.plot(steps, mean, label=f"{label} (n={len(runs)})")
         if len(runs) > 1:
-            ax.fill_between(steps, values.min(0), values.max(0), alpha=0.2)
+            ax.fill_between(steps, low, high, alpha=0.2)
     ax.set_xlabel("env steps")
     ax.set_ylabel(ylabel)
     ax.set_title(title)

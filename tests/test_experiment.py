@@ -31,6 +31,26 @@ def test_the_protocol_holds_the_papers_runs():
     assert not any(r.trains for r in baselines) and runs["greedy-A"].tests == runs["htaradrq-A-s0"].tests
 
 
+def test_fig5_averages_seeds_that_evaluated_near_not_at_the_same_steps():
+    """Distributed runs evaluate at 5,024 in one seed and 5,056 in another
+    (and once more at each resume): the seeds' mean must still be drawn."""
+    import numpy as np
+
+    from navctl.common.figures import seed_spread
+
+    a = [(5024, 0.5), (10048, 0.9), (15008, 1.0)]
+    b = [(5056, 0.7), (9984, 0.7), (12000, 0.8), (15040, 0.9)]
+    steps, mean, low, high = seed_spread([a, b])
+    assert steps[0] == 5056 and steps[-1] == 15008 and len(steps) == 5  # the range both cover
+    at_10048 = list(steps).index(10048)
+    b_there = 0.7 + (10048 - 9984) / (12000 - 9984) * 0.1
+    assert np.isclose(mean[at_10048], (0.9 + b_there) / 2) and np.isclose(high[at_10048], 0.9)
+    assert np.all(low <= mean) and np.all(mean <= high)
+    steps, mean, _, _ = seed_spread([a])
+    assert list(steps) == [5024, 10048, 15008] and list(mean) == [0.5, 0.9, 1.0]  # one run: its own points
+    assert len(seed_spread([a, []])[0]) == 0 and len(seed_spread([a, [(20000, 1.0)]])[0]) == 0
+
+
 def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_tests(tmp_path):
     root = tmp_path / "paper"
     args = ["experiment", "run", "--root", str(root), "--actors", "1", "--test-episodes", "3"]
