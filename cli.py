@@ -704,6 +704,17 @@ def zenoh_config_cmd(role: str = typer.Option(..., help="router, learner, actor 
 
 ExpRootOpt = typer.Option(Path("runs/paper"), "--root", help="one folder per run under here")
 BudgetOpt = typer.Option(100_000, "--budget", min=1, help="env steps every run gets (the paper: 100,000)")
+RecordOpt = typer.Option(Path("docs/results/paper/results.json"), "--record",
+                         help="the report's record (in git) of runs whose folders another machine held")
+
+
+def _record(path: Path):
+    from navctl.experiment import recorded
+
+    try:
+        return recorded(path)
+    except ValueError as e:
+        _fail(str(e))
 
 
 def _selected(only: Optional[str], group: Optional[str]):
@@ -722,21 +733,27 @@ def _selected(only: Optional[str], group: Optional[str]):
 
 
 @experiment_app.command("plan")
-def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt,
+def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt, record: Path = RecordOpt,
                     as_json: bool = typer.Option(False, "--json")) -> None:
-    """Every run of the protocol, with how far it has got."""
-    from navctl.experiment import finished, progress
+    """Every run of the protocol, with how far it has got (here, or on the
+    record where this machine holds less of it)."""
+    from navctl.experiment import ahead_of_record, finished, progress
 
-    rows = [progress(root, r) for r in _selected(None, None)]
+    recorded = _record(record)
+    rows = []
+    for spec in _selected(None, None):
+        live, rec = progress(root, spec), recorded.get(spec.name)
+        rows.append({**live, "source": str(root)} if ahead_of_record(live, rec) else {**rec.row, "source": str(record)})
     if as_json:
         typer.echo(json.dumps({"root": str(root), "budget": budget, "runs": rows}, indent=2))
         return
     typer.echo(f"{'run':<40}{'group':<10}{'trains on':<10}{'steps':>9}  tests")
     for r in rows:
         tests = ", ".join(r["tests_done"]) or "-"
-        typer.echo(f"{r['name']:<40}{r['group']:<10}{r['env']:<10}{r['steps']:>9}  {tests}")
+        where = "" if r["source"] == str(root) else "  (on record)"
+        typer.echo(f"{r['name']:<40}{r['group']:<10}{r['env']:<10}{r['steps']:>9}  {tests}{where}")
     done = sum(finished(r, budget) for r in rows)
-    typer.echo(f"{done}/{len(rows)} runs complete at a budget of {budget:,} env steps ({root})")
+    typer.echo(f"{done}/{len(rows)} runs complete at a budget of {budget:,} env steps ({root}, {record})")
 
 
 @experiment_app.command("run")
@@ -748,17 +765,28 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                                             "each logging to ROOT/<name>.log"),
                    episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene"),
                    hours: Optional[float] = typer.Option(None, min=0.0001, help="wall-clock limit: then every run "
-                                                         "checkpoints and stops, as on Ctrl-C")
-                   ) -> None:
+                                                         "checkpoints and stops, as on Ctrl-C"),
+                   record: Path = RecordOpt) -> None:
     """Train (or resume) each selected run to the budget and write its final
     tests; Ctrl-C (or --hours running out) stops every run with a checkpoint,
-    run again to continue."""
-    from navctl.experiment import Launcher, run_all, stop_after
+    run again to continue. A run finished on the record is not trained
+    again unless --only names it."""
+    from navctl.experiment import Launcher, ahead_of_record, finished, progress, run_all, stop_after
 
+    recorded = _record(record)
+    named = set(only.split(",")) if only else set()
+    specs = []
+    for spec in _selected(only, group):
+        rec = recorded.get(spec.name)
+        if spec.name not in named and rec and finished(rec.row, budget) and not ahead_of_record(progress(root, spec),
+                                                                                               rec):
+            typer.echo(f"{spec.name}: finished on the record ({record}), skipped (--only {spec.name} reruns it)")
+        else:
+            specs.append(spec)
     launch = Launcher(actors=actors, episodes=episodes, stop=_stop_on_signals())
     if hours is not None:
         stop_after(launch.stop, hours, typer.echo)
-    if not run_all(root, _selected(only, group), budget, launch, jobs, typer.echo):
+    if not run_all(root, specs, budget, launch, jobs, typer.echo):
         raise typer.Exit(1)
 
 
@@ -786,7 +814,10 @@ def experiment_report(root: Path = ExpRootOpt, budget: int = BudgetOpt,
     unseen layouts and the joint run, from the runs that have finished."""
     from navctl.experiment import report
 
-    r = report(root, out, budget)
+    try:
+        r = report(root, out, budget)
+    except ValueError as e:
+        _fail(str(e))
     typer.echo(f"wrote {r['report']} ({len(r['missing'])} run(s) not finished at this budget)")
 
 

@@ -303,6 +303,79 @@ def _tests(root: Path, spec: RunSpec) -> dict[tuple[str, int], dict]:
     return {(s, k): json.loads(test_file(folder, s, k).read_text()) for s, k in spec.tests if _tested(folder, s, k)}
 
 
+# ---------------------------------------------------------------------------
+# the record: what a report stated, kept in git beside it
+#
+# Run folders hold checkpoints and replay (hundreds of MB a run) and stay on
+# the machine that trained them; a new machine starts without them. The
+# report's results.json is the record that travels: each run's progress,
+# final tests and evaluation curve. A later report (or run) on a machine
+# that lacks a folder takes the run from the record rather than losing it.
+
+@dataclass
+class Recorded:
+    row: dict                                   # the run's `progress` row
+    tests: dict[tuple[str, int], dict]          # (scene, layout) -> its test-*.json
+    curve: list[tuple[int, float]] | None       # Fig. 5's evaluations; None: not on record
+
+
+def _number(value, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value or abs(value) == float("inf"):
+        raise ValueError(f"{what} is {value!r}, not a finite number")
+    return value
+
+
+def recorded(path: Path, budget: int | None = None) -> dict[str, Recorded]:
+    """The runs a report wrote into `path` (its results.json), by name; {} if
+    there is none. ValueError, naming what is wrong, for a file that is not
+    such a record, or (given `budget`: a report about to rewrite it) is of
+    another budget; a report never overwrites such a file. Without `budget`
+    the rows still say how far each run got, which `finished` weighs
+    against any budget."""
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+        if not isinstance(doc, dict) or not isinstance(doc.get("runs"), list):
+            raise ValueError("no list of runs")
+        if budget is not None and doc.get("budget") != budget:
+            raise ValueError(f"it is of a budget of {doc.get('budget')!r}, not {budget:,}: report at its budget "
+                             "or to another --out")
+        planned = {r.name for r in protocol()}
+        out = {}
+        for row in doc["runs"]:
+            name = row.get("name") if isinstance(row, dict) else None
+            if name not in planned:
+                raise ValueError(f"run {name!r} is not in the protocol")
+            _number(row.get("steps"), f"{name}'s steps")
+            if not isinstance(row.get("tests_done"), list) or not isinstance(row.get("complete"), bool):
+                raise ValueError(f"{name}'s row lacks tests_done / complete")
+            tests = {}
+            for key, test in doc.get("tests", {}).get(name, {}).items():
+                scene, _, layout = key.partition("/")
+                for k in ("success_rate", "collision_rate", "timeout_rate"):
+                    _number(test.get(k), f"{name}'s {k} on {key}")
+                if test.get("mean_collision_steps", 0) is not None:   # Table II's; None: no crash
+                    _number(test.get("mean_collision_steps"), f"{name}'s mean_collision_steps on {key}")
+                tests[(scene, int(layout))] = test
+            curve = doc.get("curves", {}).get(name)
+            if curve is not None:
+                curve = [(int(_number(s, f"{name}'s curve step")), float(_number(v, f"{name}'s curve value")))
+                         for s, v in curve]
+            out[name] = Recorded(row, tests, curve)
+        return out
+    except (ValueError, TypeError, AttributeError, UnicodeDecodeError) as e:  # JSONDecodeError is a ValueError
+        raise ValueError(f"{path} is not a report's record: {e}") from None
+
+
+def ahead_of_record(live: dict, rec: Recorded | None) -> bool:
+    """A run folder holds at least what the record says of the run (so it,
+    not the record, is reported): more steps, or as many and as many tests."""
+    if rec is None:
+        return True
+    return (live["steps"], len(live["tests_done"])) >= (rec.row["steps"], len(rec.row["tests_done"]))
+
+
 def _mean(values: list[float]) -> float | None:
     return sum(values) / len(values) if values else None
 
@@ -316,9 +389,11 @@ def _cell(ours: tuple[float | None, int, int], paper: float | None, percent: boo
     return mine if paper is None else f"{mine} ({paper}{' %' if percent else ''})"
 
 
-def _attention(root: Path, out: Path, tests: dict) -> list[str]:
+def _attention(root: Path, out: Path, tests: dict, drawable: set[str]) -> list[str]:
     """Figs. 7-9: flying straight, turning and near an obstacle, drawn from
-    each scene's tested htaradrq run (seed 0), on its first test episode."""
+    each scene's tested htaradrq run (seed 0), on its first test episode;
+    a run in the record alone (`drawable` lacks it) keeps the figures an
+    earlier report drew from its checkpoint."""
     from navctl.common import checkpoint
     from navctl.common.env import UAVNavEnv
     from navctl.common.figures import MOMENTS, attention_moment
@@ -326,27 +401,45 @@ def _attention(root: Path, out: Path, tests: dict) -> list[str]:
     lines = []
     for scene in SCENES:
         name = f"htaradrq-{scene}-s0"
-        if (scene, 0) not in tests[name]:
+        if (scene, 0) in tests[name] and name in drawable:
+            agent = checkpoint.load_agent(root / name)
+            env = UAVNavEnv(scene, height=agent.cfg.height, width=agent.cfg.width)
+            for moment in MOMENTS:
+                attention_moment(agent, env, 0, moment, out / f"attention-{scene}-{moment}.png")
+            env.close()
+        elif not all((out / f"attention-{scene}-{moment}.png").is_file() for moment in MOMENTS):
             continue
-        agent = checkpoint.load_agent(root / name)
-        env = UAVNavEnv(scene, height=agent.cfg.height, width=agent.cfg.width)
-        for moment in MOMENTS:
-            attention_moment(agent, env, 0, moment, out / f"attention-{scene}-{moment}.png")
-        env.close()
         lines += [" ".join(f"![{moment} {scene}](attention-{scene}-{moment}.png)" for moment in MOMENTS), ""]
     return lines
+
+
+def _curve(folder: Path) -> list[tuple[int, float]] | None:
+    from navctl.learner.metrics import eval_curve
+
+    try:
+        return eval_curve(folder)[1]
+    except ValueError:  # not trained here
+        return None
 
 
 def report(root: Path, out: Path, budget: int) -> dict:
     """Fig. 5 curves and Fig. 6 bars per scene, Tables II and III beside the
     paper's, unseen layouts and the joint run: `out/report.md` + figures +
-    `out/results.json`. Runs not yet trained or tested are left out and named."""
+    `out/results.json`. Runs not yet trained or tested are left out and named;
+    a run this machine holds less of than the previous `out/results.json`
+    recorded is taken from that record (see `recorded`)."""
     from navctl.common.figures import curves_figure, outcome_bars
-    from navctl.learner.metrics import eval_curve
 
     runs = protocol()
-    tests = {r.name: _tests(root, r) for r in runs}
-    state = {r.name: progress(root, r) for r in runs}
+    record = recorded(out / "results.json", budget)
+    state, tests, curves, from_record = {}, {}, {}, []
+    for r in runs:
+        live, rec = progress(root, r), record.get(r.name)
+        if ahead_of_record(live, rec):
+            state[r.name], tests[r.name], curves[r.name] = live, _tests(root, r), _curve(root / r.name)
+        else:
+            state[r.name], tests[r.name], curves[r.name] = rec.row, rec.tests, rec.curve
+            from_record.append(r.name)
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"# Results: the paper's experiments on A, B, C (`cpu` preset, budget {budget:,} env steps)", "",
              "Paper's numbers in parentheses where the rows match (AirSim scenes, 144x256 frames, their own "
@@ -356,18 +449,25 @@ def report(root: Path, out: Path, budget: int) -> dict:
     bars = []
     compared = ("main", "baseline")
     for scene in SCENES:
+        main = [r for r in runs if r.group == "main" and r.env == scene]
         groups = {}
-        for r in runs:
-            if r.group == "main" and r.env == scene and (root / r.name / "metrics.jsonl").is_file():
-                _, points = eval_curve(root / r.name)
-                if points:
-                    groups.setdefault(r.algo, []).append(points)
-        if groups:
+        for r in main:
+            if curves[r.name]:
+                groups.setdefault(r.algo, []).append(curves[r.name])
+        lost = [r.name for r in main if state[r.name]["steps"] > 0 and curves[r.name] is None]
+        figure = out / f"curves-{scene}.png"
+        keep = bool(lost) and figure.is_file()   # never redrawn with fewer runs than it was drawn from
+        if groups and not keep:
             flat = {f"{p} (test)": tests[f"{p}-{scene}"][(scene, 0)]["success_rate"] for p in BASELINES
                     if (scene, 0) in tests[f"{p}-{scene}"]}
-            curves_figure(groups, out / f"curves-{scene}.png", "success rate (40 episodes)",
+            curves_figure(groups, figure, "success rate (40 episodes)",
                           f"Fig. 5: evaluations during training, scene {scene} (budget {budget:,})", flat)
-            lines += [f"![curves {scene}](curves-{scene}.png)", ""]
+        if figure.is_file():
+            lines += [f"![curves {scene}]({figure.name})", ""]
+        if lost:
+            lines += [f"The evaluations of {', '.join(lost)} are not on record, so "
+                      + ("this figure is the one an earlier report drew with them." if keep else
+                         "they are not in this figure."), ""]
         for algo in BASELINES + ALGOS:
             docs = [tests[r.name][(scene, 0)] for r in runs if r.group in compared and r.env == scene
                     and r.algo == algo and (scene, 0) in tests[r.name]]
@@ -378,7 +478,7 @@ def report(root: Path, out: Path, budget: int) -> dict:
     if bars:
         outcome_bars(bars, out / "outcomes.png", "Fig. 6: test episodes by outcome")
         lines += ["![outcomes](outcomes.png)", ""]
-    lines += _attention(root, out, tests)
+    lines += _attention(root, out, tests, {n for n in state if n not in from_record})
 
     def mean_of(algo: str, scene: str, key: str, group: str = "main") -> tuple[float | None, int, int]:
         planned = [r for r in runs if r.algo == algo and r.env == scene and r.group in (group, *compared)]
@@ -406,8 +506,11 @@ def report(root: Path, out: Path, budget: int) -> dict:
                              f"{100 * d['timeout_rate']:.0f} % |")
     missing = [n for n, st in state.items() if not finished(st, budget)]
     lines += ["", f"Not finished at this budget ({len(missing)} of {len(runs)}): " + (", ".join(missing) or "none"), ""]
+    if from_record:
+        lines += [f"Taken from the record (results.json), as {root} holds less of them: " + ", ".join(from_record), ""]
     (out / "report.md").write_text("\n".join(lines))
     doc = {"budget": budget, "runs": list(state.values()),
-           "tests": {n: {f"{s}/{k}": d for (s, k), d in t.items()} for n, t in tests.items()}}
+           "tests": {n: {f"{s}/{k}": d for (s, k), d in t.items()} for n, t in tests.items()},
+           "curves": {n: c for n, c in curves.items() if c is not None}}
     (out / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
     return {"report": str(out / "report.md"), "missing": missing}

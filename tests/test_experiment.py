@@ -52,10 +52,11 @@ def test_fig5_averages_seeds_that_evaluated_near_not_at_the_same_steps():
 
 
 def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_tests(tmp_path):
-    root = tmp_path / "paper"
-    args = ["experiment", "run", "--root", str(root), "--actors", "1", "--test-episodes", "3"]
+    root, kept = tmp_path / "paper", tmp_path / "r" / "results.json"   # the report's record, written below
+    args = ["experiment", "run", "--root", str(root), "--actors", "1", "--test-episodes", "3", "--record", str(kept)]
     navctl(*args, "--only", "sac-B-s0,sac-C-s0,greedy-B", "--jobs", "2", "--budget", "300")
-    plan = {r["name"]: r for r in json.loads(navctl("experiment", "plan", "--root", str(root), "--json").stdout)["runs"]}
+    plan = {r["name"]: r for r in json.loads(navctl("experiment", "plan", "--root", str(root), "--record", str(kept),
+                                                    "--json").stdout)["runs"]}
     for name, scene in (("sac-B-s0", "B"), ("sac-C-s0", "C")):
         assert plan[name]["steps"] >= 300 and plan[name]["tests_done"] == [scene] and plan[name]["complete"]
         log = (root / f"{name}.log").read_text()    # with --jobs each run logs to its own file
@@ -71,12 +72,16 @@ def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_test
     first = row["steps"]        # actors overshoot a budget by what is in flight
     resumed = navctl(*args, "--budget", str(first + 300)).stdout       # resumes, does not restart
     assert "train sac on B" in resumed and " on A " not in resumed, "resumed on its own scene"
-    row = next(r for r in json.loads(navctl("experiment", "plan", "--root", str(root), "--json").stdout)["runs"]
-               if r["name"] == "sac-B-s0")
+    row = next(r for r in json.loads(navctl("experiment", "plan", "--root", str(root), "--record", str(kept),
+                                            "--json").stdout)["runs"] if r["name"] == "sac-B-s0")
     assert row["steps"] >= first + 300 and row["tests_done"] == ["B"]
     retested = json.loads((root / "sac-B-s0" / "test-B.json").read_text())["checkpoint"]
     assert retested != test["checkpoint"], "a larger budget makes the old test stale"
+    with open(root / "sac-B-s0" / "metrics.jsonl", "a") as f:  # runs this short reach no 5,000-step evaluation
+        for step, success in ((first, 0.25), (first + 300, 0.5)):
+            f.write(json.dumps({"kind": "eval", "step": step, "success_rate": success}) + "\n")
     navctl("experiment", "report", "--root", str(root), "--budget", str(first + 300), "--out", str(tmp_path / "r"))
+    assert (tmp_path / "r" / "curves-B.png").is_file() and not (tmp_path / "r" / "curves-A.png").exists()
     # ship: the best of the newest checkpoints on validation episodes, exported and tested
     model = tmp_path / "models" / "sac-B"
     navctl("experiment", "ship", "--root", str(root), "--run", "sac-B-s0", "--out", str(model), "--candidates", "2",
@@ -101,6 +106,62 @@ def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_test
     assert f"| greedy | - | {'-' if crash is None else f'{crash:.1f}'} | - |" in text   # Table II, no paper row
     bad = navctl("experiment", "run", "--root", str(root), "--only", "nope-A-s0", check=False)
     assert bad.returncode == 2 and "not in the protocol" in bad.stderr
+    _a_new_machine_reports_and_runs_from_the_record(tmp_path, kept, first + 300, text)
+
+
+def _a_new_machine_reports_and_runs_from_the_record(tmp_path, record, budget: int, text: str) -> None:
+    """A machine without the run folders (a fresh clone): the report keeps
+    every run the record holds, `plan` shows them, and `run` does not train
+    a finished one again unless --only names it."""
+    fresh = tmp_path / "fresh"
+    doc = json.loads(record.read_text())
+    assert doc["curves"]["sac-B-s0"][-1] == [budget, 0.5] and doc["curves"]["sac-C-s0"] == []
+    navctl("experiment", "report", "--root", str(fresh), "--budget", str(budget), "--out", str(record.parent))
+    again = (record.parent / "report.md").read_text()
+    assert again.split("## Table II")[1].split("## Beyond")[0] == text.split("## Table II")[1].split("## Beyond")[0]
+    assert "Taken from the record" in again and "sac-B-s0" in again.split("Taken from the record")[1]
+    assert "not on record" not in again and json.loads(record.read_text())["curves"] == doc["curves"]
+    # a record from before curves were kept: Fig. 5 is not redrawn without them, and the report says so
+    figure = (record.parent / "curves-B.png").read_bytes()
+    record.write_text(json.dumps({k: v for k, v in doc.items() if k != "curves"}))
+    navctl("experiment", "report", "--root", str(fresh), "--budget", str(budget), "--out", str(record.parent))
+    assert (record.parent / "curves-B.png").read_bytes() == figure
+    assert "sac-B-s0 are not on record, so this figure is the one an earlier report drew" in \
+        (record.parent / "report.md").read_text()
+    plan = {r["name"]: r for r in json.loads(navctl("experiment", "plan", "--root", str(fresh), "--budget", str(budget),
+                                                    "--record", str(record), "--json").stdout)["runs"]}
+    assert plan["sac-B-s0"]["complete"] and plan["sac-B-s0"]["source"] == str(record)
+    assert plan["greedy-A"]["source"] == str(fresh) and not plan["greedy-A"]["complete"]
+    out = navctl("experiment", "run", "--root", str(fresh), "--group", "baseline", "--budget", str(budget),
+                 "--record", str(record), "--test-episodes", "2").stdout
+    assert "greedy-B: finished on the record" in out and not (fresh / "greedy-B").exists()
+    assert json.loads((fresh / "random-B" / "test-B.json").read_text())["episodes"] == 2
+
+
+@pytest.mark.parametrize("damage", ["not json", "wrong budget", "nan", "infinite", "unknown run"])
+def test_a_damaged_record_stops_the_report_and_is_left_as_it_was(tmp_path, damage):
+    out = tmp_path / "r"
+    out.mkdir()
+    good = {"budget": 500, "runs": [{"name": "greedy-B", "algo": "greedy", "env": "B", "seed": 0,
+                                     "group": "baseline", "steps": 0, "tests_done": ["B"], "complete": True}],
+            "tests": {"greedy-B": {"B/0": {"success_rate": 0.1, "collision_rate": 0.9, "timeout_rate": 0.0,
+                                             "mean_collision_steps": 12.5}}}}
+    text = {"not json": '{"budget": 500, "runs": [',
+            "wrong budget": json.dumps({**good, "budget": 100}),
+            "nan": json.dumps(good).replace("0.1", "NaN"),
+            "infinite": json.dumps(good).replace("12.5", "Infinity"),
+            "unknown run": json.dumps(good).replace('"greedy-B", "algo"', '"greedy-Z", "algo"')}[damage]
+    (out / "results.json").write_text(text)
+    commands = [["report", "--out", str(out)], ["plan", "--record", str(out / "results.json")],
+                ["run", "--group", "baseline", "--record", str(out / "results.json")]]
+    for cmd in commands[:1] if damage == "wrong budget" else commands:   # plan and run weigh steps, not budgets
+        bad = navctl("experiment", *cmd, "--root", str(tmp_path / "paper"), "--budget", "500", check=False)
+        assert bad.returncode == 2 and "is not a report's record" in bad.stderr
+    assert (out / "results.json").read_text() == text and sorted(p.name for p in out.iterdir()) == ["results.json"]
+    if damage == "nan":  # and the good record is taken: a run this machine has not, reported from the record
+        (out / "results.json").write_text(json.dumps(good))
+        navctl("experiment", "report", "--out", str(out), "--root", str(tmp_path / "paper"), "--budget", "500")
+        assert "| greedy | - | 12.5 | - |" in (out / "report.md").read_text()
 
 
 def test_report_draws_attention_and_fills_tables_from_tested_runs(tmp_path):
