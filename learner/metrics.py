@@ -29,12 +29,13 @@ class Metrics:
         self.updates_last = 0
         self.step_last = 0
 
-    def write(self, kind: str, step: int, values: dict[str, Any]) -> None:
+    def write(self, kind: str, step: int, values: dict[str, Any], tag: str | None = None) -> None:
+        """One record of `kind`; its numbers also go to TensorBoard under `tag` (default: the kind)."""
         self.file.write(json.dumps({"kind": kind, "step": step, "time": round(time.time(), 3), **values}) + "\n")
         self.file.flush()
         for k, v in values.items():
             if isinstance(v, (int, float)):
-                self.tb.add_scalar(f"{kind}/{k}", v, step)
+                self.tb.add_scalar(f"{tag or kind}/{k}", v, step)
 
     def add_update(self, out: dict[str, float] | None) -> None:
         if out:
@@ -65,9 +66,12 @@ class Metrics:
                  f"crash {crash:4.0%}  return {sum(self.returns) / n:+6.2f}  {steps_per_s:5.1f} steps/s  "
                  f"{ups:5.1f} upd/s  eta {eta / 60:5.1f} min")
 
-    def eval(self, step: int, result: EvalResult) -> None:
+    def eval(self, step: int, result: EvalResult, env: str | None = None) -> None:
+        """An evaluation; `env` names the scene where a run evaluates on several
+        (a joint run's evaluators), so their curves stay apart."""
         values = {k: v for k, v in result.to_dict().items() if k != "outcomes"}
-        self.write("eval", step, values)
+        self.write("eval", step, values if env is None else {"env": env, **values},
+                   None if env is None else f"eval/{env}")
         self.log(f"eval @ {step}: success {result.success_rate:.0%}  collision {result.collision_rate:.0%}  "
                  f"timeout {result.timeout_rate:.0%}  mean return {result.mean_return:+.2f} "
                  f"({result.episodes} episodes)")
@@ -77,15 +81,35 @@ class Metrics:
         self.tb.close()
 
 
-def eval_curve(run: Path, metric: str = "success_rate") -> tuple[dict[str, Any], list[tuple[int, float]]]:
-    """A run's `run.json` and its evaluations of `metric` against env steps
-    (for Fig. 5); ValueError if the folder is not a training run."""
+def _evals(run: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """A run's `run.json` and its eval records, each with the scene it was
+    flown on (records before scenes were written are the run's own env)."""
     meta_file, metrics_file = Path(run) / "run.json", Path(run) / "metrics.jsonl"
     if not meta_file.is_file() or not metrics_file.is_file():
         raise ValueError(f"{run} is not a training run (no run.json / metrics.jsonl)")
-    points = []
-    for line in metrics_file.read_text().splitlines():
-        rec = json.loads(line)
-        if rec.get("kind") == "eval" and rec.get(metric) is not None:
-            points.append((rec["step"], float(rec[metric])))
-    return json.loads(meta_file.read_text()), points
+    meta = json.loads(meta_file.read_text())
+    records = [json.loads(line) for line in metrics_file.read_text().splitlines()]
+    return meta, [{"env": meta.get("env"), **r} for r in records if r.get("kind") == "eval"]
+
+
+def eval_curve(run: Path, metric: str = "success_rate", env: str | None = None
+               ) -> tuple[dict[str, Any], list[tuple[int, float]]]:
+    """A run's `run.json` and its evaluations of `metric` against env steps
+    (for Fig. 5), on scene `env` alone if given; ValueError if the folder is
+    not a training run."""
+    meta, records = _evals(run)
+    return meta, [(r["step"], float(r[metric])) for r in records
+                  if r.get(metric) is not None and env in (None, r["env"])]
+
+
+def evaluated_boundaries(run: Path, every: int) -> dict[str, int]:
+    """Per scene, the last `every`-step boundary (step // every) a run's
+    evaluations reached: what a resumed learner has already logged."""
+    try:
+        _, records = _evals(run)
+    except ValueError:
+        return {}
+    last: dict[str, int] = {}
+    for r in records:
+        last[r["env"]] = max(last.get(r["env"], -1), r["step"] // every)
+    return last

@@ -40,7 +40,7 @@ from navctl.common.baselines import EvalResult
 from navctl.common.config import TrainConfig
 from navctl.learner.core import HTARADrQ
 from navctl.learner.ingest import Ingest, RateLimiter
-from navctl.learner.metrics import Metrics
+from navctl.learner.metrics import Metrics, evaluated_boundaries
 
 FREE_CREDIT = 1_000_000  # what "no limit" looks like to an actor
 
@@ -105,6 +105,11 @@ class Learner:
         self.lag_ema = 0.0
         self.actor_stats: dict[str, P.ActorStats] = {}
         self.evals: "queue.Queue[P.EvalReport]" = queue.Queue()
+        # An evaluator (re)started beside a resumed learner evaluates at once, to
+        # catch up one a stop may have cut off; where its 5k-step boundary was
+        # evaluated before the stop, that report is a repeat and is not logged,
+        # so every boundary has one point on the run's curve.
+        self.evaluated = evaluated_boundaries(out, cfg.eval_every) if opts.resume else {}
         self.stop = threading.Event()
         self.want_checkpoint = threading.Event()
         self.weights_msg = b""
@@ -311,9 +316,15 @@ class Learner:
                 while not self.evals.empty():
                     r = self.evals.get()
                     last_eval = max(last_eval, r.step)
+                    boundary = r.step // self.cfg.eval_every
+                    if boundary <= self.evaluated.get(r.env, -1):
+                        self.log(f"eval @ {r.step} on {r.env}: a repeat of the one logged at this "
+                                 f"{self.cfg.eval_every}-step boundary before the resume, not logged")
+                        continue
+                    self.evaluated[r.env] = boundary
                     crash = None if r.mean_collision_steps < 0 else r.mean_collision_steps
-                    metrics.eval(r.step, EvalResult(r.episodes, r.success_rate, r.collision_rate,
-                                                    r.timeout_rate, crash, r.mean_return, r.mean_steps, []))
+                    metrics.eval(r.step, EvalResult(r.episodes, r.success_rate, r.collision_rate, r.timeout_rate,
+                                                    crash, r.mean_return, r.mean_steps, []), env=r.env)
                 if now - t_log >= opts.log_every_s:
                     self._progress(st, (c.env_steps - s_log) / (now - t_log), metrics, seen)
                     t_log, s_log = now, c.env_steps

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import time
@@ -85,6 +86,20 @@ def test_train_with_local_actors(tmp_path):
     assert any(r["kind"] == "eval" and r["episodes"] == 2 for r in records)
     assert any(r["kind"] == "train" and r["lost_batches"] == 0 for r in records)
     assert json.loads((run / "run.json").read_text())["mode"] == "distributed"
+    # resumed to a larger budget: the new evaluator's catch-up at once repeats the
+    # 300-step boundary the first run evaluated, and that repeat is not logged
+    first = c["env_steps"]
+    before = {r["step"] // 300 for r in records if r["kind"] == "eval"}
+    proc = subprocess.run([NAVCTL, "train", "--resume", "--actors", "1", "--steps", str(first + 400), "--out", str(run)],
+                          capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    evals = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in evals if r["kind"] == "eval"]
+    assert all(r["env"] == "open" for r in evals) and max(r["step"] for r in evals) > first, "evaluated after it"
+    boundaries = [r["step"] // 300 for r in evals]
+    assert len(boundaries) == len(set(boundaries)), f"one evaluation per boundary: {[r['step'] for r in evals]}"
+    repeats = re.findall(r"eval @ (\d+) on open: a repeat of the one logged at this 300-step boundary", proc.stdout)
+    assert all(int(step) // 300 in before for step in repeats), "only boundaries evaluated before are repeats"
 
 
 def malformed(n: int):
