@@ -5,7 +5,9 @@ Every run is a folder `ROOT/<name>` trained with the distributed trainer
 (`navctl train --actors N`), resumable across sessions (checkpoints every
 5,000 steps and on Ctrl-C; `run` picks up where a folder stopped), followed by
 the final 100-episode test per scene it is judged on (`navctl eval`), written
-as `test-<scene>.json` beside it. A run is done when both exist.
+as `test-<scene>.json` beside it. A run is done when both exist. Run folders
+stay on the machine that trained them; the report's `results.json`, kept in
+git, is the record of every run that travels (see `recorded`).
 
 The protocol:
 - main (Fig. 5, Fig. 6, Table II): sac, drq, adrq, taradrq, htaradrq on each
