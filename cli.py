@@ -737,13 +737,13 @@ def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt, record: Pa
                     as_json: bool = typer.Option(False, "--json")) -> None:
     """Every run of the protocol, with how far it has got (here, or on the
     record where this machine holds less of it)."""
-    from navctl.experiment import ahead_of_record, finished, progress
+    from navctl.experiment import finished, standing
 
     recorded = _record(record)
     rows = []
     for spec in _selected(None, None):
-        live, rec = progress(root, spec), recorded.get(spec.name)
-        rows.append({**live, "source": str(root)} if ahead_of_record(live, rec) else {**rec.row, "source": str(record)})
+        row, rec = standing(root, spec, recorded)
+        rows.append({**row, "source": str(root if rec is None else record)})
     if as_json:
         typer.echo(json.dumps({"root": str(root), "budget": budget, "runs": rows}, indent=2))
         return
@@ -771,15 +771,14 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
     tests; Ctrl-C (or --hours running out) stops every run with a checkpoint,
     run again to continue. A run finished on the record is not trained
     again unless --only names it."""
-    from navctl.experiment import Launcher, ahead_of_record, finished, progress, run_all, stop_after
+    from navctl.experiment import Launcher, finished, run_all, standing, stop_after
 
     recorded = _record(record)
     named = set(only.split(",")) if only else set()
     specs = []
     for spec in _selected(only, group):
-        rec = recorded.get(spec.name)
-        if spec.name not in named and rec and finished(rec.row, budget) and not ahead_of_record(progress(root, spec),
-                                                                                               rec):
+        row, rec = standing(root, spec, recorded)
+        if rec is not None and finished(row, budget) and spec.name not in named:
             typer.echo(f"{spec.name}: finished on the record ({record}), skipped (--only {spec.name} reruns it)")
         else:
             specs.append(spec)

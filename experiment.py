@@ -370,12 +370,14 @@ def recorded(path: Path, budget: int | None = None) -> dict[str, Recorded]:
         raise ValueError(f"{path} is not a report's record: {e}") from None
 
 
-def ahead_of_record(live: dict, rec: Recorded | None) -> bool:
-    """A run folder holds at least what the record says of the run (so it,
-    not the record, is reported): more steps, or as many and as many tests."""
-    if rec is None:
-        return True
-    return (live["steps"], len(live["tests_done"])) >= (rec.row["steps"], len(rec.row["tests_done"]))
+def standing(root: Path, spec: RunSpec, record: dict[str, Recorded]) -> tuple[dict, Recorded | None]:
+    """How far a run got: its `progress` row here, or the record's where this
+    machine's folder holds less (fewer steps, or as many and fewer tests),
+    with that `Recorded` as the second item (None: the folder's)."""
+    live, rec = progress(root, spec), record.get(spec.name)
+    if rec is None or (live["steps"], len(live["tests_done"])) >= (rec.row["steps"], len(rec.row["tests_done"])):
+        return live, None
+    return rec.row, rec
 
 
 def _mean(values: list[float]) -> float | None:
@@ -436,11 +438,11 @@ def report(root: Path, out: Path, budget: int) -> dict:
     record = recorded(out / "results.json", budget)
     state, tests, curves, from_record = {}, {}, {}, []
     for r in runs:
-        live, rec = progress(root, r), record.get(r.name)
-        if ahead_of_record(live, rec):
-            state[r.name], tests[r.name], curves[r.name] = live, _tests(root, r), _curve(root / r.name)
+        state[r.name], rec = standing(root, r, record)
+        if rec is None:
+            tests[r.name], curves[r.name] = _tests(root, r), _curve(root / r.name)
         else:
-            state[r.name], tests[r.name], curves[r.name] = rec.row, rec.tests, rec.curve
+            tests[r.name], curves[r.name] = rec.tests, rec.curve
             from_record.append(r.name)
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"# Results: the paper's experiments on A, B, C (`cpu` preset, budget {budget:,} env steps)", "",
