@@ -34,17 +34,16 @@ class Encoder(nn.Module):
     of the final Linear: one feature per channel, no parameters to overfit.
 
     Weights and input are channels-last (NHWC): oneDNN's CPU convolutions run
-    these small one-channel frames faster so (cpu preset, one thread: htaradrq
-    sub updates 4.4 -> 5.5/s, master 18 -> 24/s, acting 650 -> 740/s; DrQ's
-    stacked frames unchanged). Checkpoints and weight messages store tensors
-    contiguous, so the layout never leaves the process."""
+    these small one-channel frames faster so (README, "Learner speed").
+    Checkpoints and weight messages store tensors contiguous, so the layout
+    never leaves the process."""
 
     def __init__(self, in_channels: int, filters: int, strides: tuple[int, ...]):
         super().__init__()
         layers: list[nn.Module] = []
         c = in_channels
         for s in strides:
-            layers += [nn.Conv2d(c, filters, 3, stride=s), nn.ReLU()]
+            layers += [nn.Conv2d(c, filters, 3, stride=s), nn.ReLU(inplace=True)]
             c = filters
         self.convs = nn.Sequential(*layers).to(memory_format=torch.channels_last)
         self.out_dim = filters
@@ -93,9 +92,11 @@ class Trunk(nn.Module):
 
 
 def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
-    """Three fully connected layers."""
-    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                         nn.Linear(hidden, out_dim))
+    """Three fully connected layers. ReLUs here and in the Encoder work in
+    place (no layer's backward needs its output before the ReLU): the same
+    numbers, one allocation less per layer (README, "Learner speed")."""
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
+                         nn.ReLU(inplace=True), nn.Linear(hidden, out_dim))
 
 
 class Critic(nn.Module):
