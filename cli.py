@@ -243,7 +243,8 @@ def train(algo: str = AlgoOpt,
           serial: bool = typer.Option(False, "--serial", help="Algorithm 1 in this one process, no bus"),
           free_running: bool = typer.Option(False, help="update as fast as possible (no insert ratio)"),
           threads: Optional[int] = typer.Option(None, "--threads", min=1, help="the learner's torch threads "
-                                                "(default: the cores less the actors, at least 1)"),
+                                                "(default: every core; with --free-running the cores "
+                                                "less the actors, at least 1)"),
           sets: list[str] = SetOpt) -> None:
     """Train one algorithm: a learner and N local actor processes over a
     loopback Zenoh bus (no router), or with --serial the one-process loop."""
@@ -283,7 +284,12 @@ def _train_distributed(cfg, envs: list[str], out: Path, seed: int, resume: bool,
 
     import torch
 
-    torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) - n))  # the actors need cores too
+    # Throttled to the learner's update ratio, actors idle most of the time and
+    # the learner is what limits training: it gets every core (README,
+    # "Distributed training": 6.0 against 8.0 env steps/s on 2 cores). Free
+    # running, the actors are busy too and keep a core each.
+    busy_actors = n if free_running else 0
+    torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) - busy_actors))
     typer.echo(f"learner on {torch.get_num_threads()} torch thread(s)")
     endpoint = free_tcp_endpoint()
     run = _run_name(out)

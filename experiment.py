@@ -201,12 +201,11 @@ def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, job
     """The runs in protocol order, `jobs` at a time. With one job a run's
     output is this process's; with several, each run (its own learner and
     actors) writes `ROOT/<name>.log` and its learner gets an equal share of the
-    cores less its actors' (they idle most of the time, throttled by the
-    learner's update ratio, so one learner thread per core is the useful
-    parallelism on a small machine). Once a run stops early (a stop, a
-    failure) no further run starts. True when every run finished."""
+    cores (its actors idle most of the time, throttled by the learner's update
+    ratio). Once a run stops early (a stop, a failure) no further run starts.
+    True when every run finished."""
     if jobs > 1 and launch.threads is None:
-        launch = replace(launch, threads=max(1, (os.cpu_count() or 1) // jobs - launch.actors))
+        launch = replace(launch, threads=max(1, (os.cpu_count() or 1) // jobs))
     pending: "queue.Queue[RunSpec]" = queue.Queue()
     for spec in specs:
         pending.put(spec)

@@ -76,6 +76,8 @@ def test_train_with_local_actors(tmp_path):
                            "--set", "eval_episodes=2", *TINY_SETS], capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "with 2 actor process(es)" in proc.stdout and "checkpoint at step" in proc.stdout
+    # throttled actors idle: the learner gets every core by default
+    assert f"learner on {os.cpu_count() or 1} torch thread(s)" in proc.stdout
     state = checkpoint.read_state(run)["state"]
     c = state["counters"]
     assert c["env_steps"] >= 500 and c["episodes"] > 0 and c["master_updates"] > 0
