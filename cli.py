@@ -285,8 +285,8 @@ def _train_distributed(cfg, envs: list[str], out: Path, seed: int, resume: bool,
     import torch
 
     # Throttled to the learner's update ratio, actors idle most of the time and
-    # the learner is what limits training: it gets every core (README,
-    # "Distributed training": 6.0 against 8.0 env steps/s on 2 cores). Free
+    # the learner is what limits training: it gets every core (README, the
+    # `--jobs N` paragraph of "Results": 6.0 against 8.0 env steps/s on 2 cores). Free
     # running, the actors are busy too and keep a core each.
     busy_actors = n if free_running else 0
     torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) - busy_actors))
