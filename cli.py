@@ -728,11 +728,14 @@ def _selected(only: Optional[str], group: Optional[str]):
 
     runs = protocol()
     if only:
-        names = set(only.split(","))
-        unknown = names - {r.name for r in runs}
+        # The order given is the order trained: a user finishing a half-done
+        # run before starting the next one says so by naming it first.
+        by_name = {r.name: r for r in runs}
+        names = list(dict.fromkeys(n.strip() for n in only.split(",") if n.strip()))
+        unknown = [n for n in names if n not in by_name]
         if unknown:
-            _fail(f"not in the protocol: {', '.join(sorted(unknown))} (see `navctl experiment plan`)")
-        runs = [r for r in runs if r.name in names]
+            _fail(f"not in the protocol: {', '.join(unknown)} (see `navctl experiment plan`)")
+        runs = [by_name[n] for n in names]
     if group:
         runs = [r for r in runs if r.group == group]
     return runs
@@ -764,7 +767,8 @@ def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt, record: Pa
 
 @experiment_app.command("run")
 def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
-                   only: Optional[str] = typer.Option(None, help="comma list of run names"),
+                   only: Optional[str] = typer.Option(None, help="comma list of run names, trained in "
+                                                      "that order"),
                    group: Optional[str] = typer.Option(None, help="main, ablation, joint or baseline"),
                    actors: int = typer.Option(2, "--actors", min=1, help="actor processes per run"),
                    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="runs trained at the same time, "
@@ -780,7 +784,7 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
     from navctl.experiment import Launcher, finished, run_all, standing, stop_after
 
     recorded = _record(record)
-    named = set(only.split(",")) if only else set()
+    named = {n.strip() for n in only.split(",")} if only else set()
     specs = []
     for spec in _selected(only, group):
         row, rec = standing(root, spec, recorded)

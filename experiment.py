@@ -198,7 +198,7 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
 
 
 def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, jobs: int = 1, log=print) -> bool:
-    """The runs in protocol order, `jobs` at a time. With one job a run's
+    """The runs in the order given, `jobs` at a time. With one job a run's
     output is this process's; with several, each run (its own learner and
     actors) writes `ROOT/<name>.log` and its learner gets an equal share of the
     cores (its actors idle most of the time, throttled by the learner's update

@@ -136,6 +136,10 @@ def _a_new_machine_reports_and_runs_from_the_record(tmp_path, record, budget: in
                  "--record", str(record), "--test-episodes", "2").stdout
     assert "greedy-B: finished on the record" in out and not (fresh / "greedy-B").exists()
     assert json.loads((fresh / "random-B" / "test-B.json").read_text())["episodes"] == 2
+    out = navctl("experiment", "run", "--root", str(fresh), "--only", "random-C, greedy-B,random-C", "--budget",
+                 str(budget), "--record", str(record), "--test-episodes", "1").stdout   # --only names it: rerun
+    assert out.index("random-C: done") < out.index("greedy-B: final test") and out.count("random-C: done") == 1
+    assert json.loads((fresh / "greedy-B" / "test-B.json").read_text())["episodes"] == 1
 
 
 @pytest.mark.parametrize("damage", ["not json", "wrong budget", "nan", "infinite", "unknown run"])
