@@ -504,21 +504,22 @@ def _report(doc: dict, as_json: bool, out: Optional[Path]) -> None:
 @bench_app.command("learner")
 def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
                   algo: str = typer.Option("htaradrq"), seconds: float = typer.Option(10.0),
-                  device: str = typer.Option("cpu", help="cpu or cuda"),
+                  device: str = typer.Option("cpu", help="cpu or cuda"), sets: list[str] = SetOpt,
                   json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
-    """Sub-policy and master updates per second for a preset."""
+    """Sub-policy and master updates per second for a preset (with --set
+    overrides, e.g. net.encoder_dtype=bfloat16)."""
     from navctl.common.config import preset as make_preset
     from navctl.learner.bench import bench_learner as run
 
     try:
-        cfg = make_preset(preset, algo)
-    except ValueError as e:
+        cfg = make_preset(preset, algo, **_parse_sets(sets))
+    except (ValueError, TypeError) as e:
         _fail(str(e))
     report = run(cfg, seconds, device)
     for r in report["results"]:
         master = "-" if r["master_updates_per_s"] is None else f"{r['master_updates_per_s']:.1f}"
         typer.echo(f"{r['algo']} {preset}: batch {r['batch_size']}, {r['height']}x{r['width']}, "
-                   f"K={r['averaged_k']}, {r['device_name']} ({r['torch_threads']} threads): "
+                   f"K={r['averaged_k']}, encoder {r['encoder_dtype']}, {r['device_name']} ({r['torch_threads']} threads): "
                    f"{r['sub_updates_per_s']:.1f} sub-policy updates/s, {master} master updates/s")
     _write_json(json_out, report)
 

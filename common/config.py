@@ -75,6 +75,9 @@ def switches_from(spec: str) -> Switches:
     return sw
 
 
+ENCODER_DTYPES = ("float32", "bfloat16")
+
+
 @dataclass(frozen=True)
 class NetConfig:
     """Network sizes. The encoder is DrQ's conv stack ending in global average
@@ -86,6 +89,7 @@ class NetConfig:
     lstm_hidden: int = 128
     hidden: int = 256                    # width of the actor's 3 and the critic's FC layers
     master_hidden: int = 256
+    encoder_dtype: str = "float32"       # "bfloat16": the convs run under autocast (README, "Learner speed")
 
 
 @dataclass(frozen=True)
@@ -134,6 +138,9 @@ class TrainConfig:
             raise ValueError("averaged_k, n_sub_policies and sub_steps must be >= 1")
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2")
+        if self.net.encoder_dtype not in ENCODER_DTYPES:
+            raise ValueError(f"net.encoder_dtype must be one of {', '.join(ENCODER_DTYPES)}, "
+                             f"got {self.net.encoder_dtype!r}")
         h, w = self.height, self.width
         for s in self.net.strides:  # 3x3 convs without padding
             h, w = (h - 3) // s + 1, (w - 3) // s + 1

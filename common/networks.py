@@ -36,9 +36,14 @@ class Encoder(nn.Module):
     Weights and input are channels-last (NHWC): oneDNN's CPU convolutions run
     these small one-channel frames faster so (README, "Learner speed").
     Checkpoints and weight messages store tensors contiguous, so the layout
-    never leaves the process."""
+    never leaves the process.
 
-    def __init__(self, in_channels: int, filters: int, strides: tuple[int, ...]):
+    With dtype "bfloat16" the convs (most of an update's time) run under
+    autocast: weights stay float32, the pooled features come out float32, so
+    the LSTM, attention and Q-heads keep full precision. It pays only where
+    the hardware has bfloat16 units (AMX on recent Xeons, any recent GPU)."""
+
+    def __init__(self, in_channels: int, filters: int, strides: tuple[int, ...], dtype: str = "float32"):
         super().__init__()
         layers: list[nn.Module] = []
         c = in_channels
@@ -47,9 +52,12 @@ class Encoder(nn.Module):
             c = filters
         self.convs = nn.Sequential(*layers).to(memory_format=torch.channels_last)
         self.out_dim = filters
+        self.bfloat16 = dtype == "bfloat16"
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.convs(x.contiguous(memory_format=torch.channels_last)).mean(dim=(2, 3))
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bfloat16):
+            y = self.convs(x.contiguous(memory_format=torch.channels_last))
+        return y.float().mean(dim=(2, 3))
 
 
 class Trunk(nn.Module):
@@ -66,7 +74,7 @@ class Trunk(nn.Module):
         super().__init__()
         self.recurrent, self.attention = sw.recurrent, sw.attention
         self.frames = net.frames
-        self.encoder = Encoder(1 if sw.recurrent else net.frames, net.filters, net.strides)
+        self.encoder = Encoder(1 if sw.recurrent else net.frames, net.filters, net.strides, net.encoder_dtype)
         if sw.recurrent:
             self.lstm = nn.LSTM(net.filters, net.lstm_hidden, batch_first=True)
             self.out_dim = net.lstm_hidden

@@ -54,7 +54,7 @@ def bench_learner(cfg: TrainConfig, seconds: float = 10.0, device: str = "cpu") 
         sync()
 
     row = {"algo": cfg.algo.name, "batch_size": cfg.batch_size, "height": cfg.height, "width": cfg.width,
-           "averaged_k": cfg.effective_k, "device": device,
+           "averaged_k": cfg.effective_k, "encoder_dtype": cfg.net.encoder_dtype, "device": device,
            "device_name": torch.cuda.get_device_name() if device.startswith("cuda") else "cpu",
            "torch_threads": torch.get_num_threads(),
            "sub_updates_per_s": _rate(sub, seconds),

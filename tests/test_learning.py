@@ -62,6 +62,26 @@ def test_gap_gives_one_feature_per_channel():
     torch.testing.assert_close(out, enc.convs(x).mean(dim=(2, 3)))
 
 
+def test_bfloat16_encoder_keeps_float32_weights_features_and_grads():
+    torch.manual_seed(0)
+    full = Encoder(1, 8, (2, 1, 1, 1))
+    half = Encoder(1, 8, (2, 1, 1, 1), dtype="bfloat16")
+    half.load_state_dict(full.state_dict())
+    x = torch.rand(5, 1, 16, 24)
+    out = half(x)
+    assert out.dtype == torch.float32 and half.convs[0].weight.dtype == torch.float32
+    assert not torch.equal(out, full(x))  # the convs did run in bfloat16
+    torch.testing.assert_close(out, full(x), rtol=0.05, atol=2e-3)  # to bfloat16's ~3 significant digits
+    out.sum().backward()
+    assert half.convs[0].weight.grad.dtype == torch.float32
+    # a whole update runs, and the config refuses what autocast has no use for
+    algo = HTARADrQ(tiny(net={**TINY_NET, "encoder_dtype": "bfloat16"}), seed=0)
+    losses = algo.subs[0].update(batch_of(algo.cfg))
+    assert math.isfinite(losses["critic_loss"])
+    with pytest.raises(ValueError, match="encoder_dtype must be one of float32, bfloat16"):
+        tiny(net={**TINY_NET, "encoder_dtype": "float16"})
+
+
 def test_attention_weights_are_a_softmax_and_weigh_lstm_outputs():
     cfg = tiny("taradrq")
     trunk = Trunk(cfg.net, cfg.algo)
