@@ -425,6 +425,24 @@ def _curve(folder: Path) -> list[tuple[int, float]] | None:
         return None
 
 
+def fig5_groups(runs: list[RunSpec], state: dict[str, dict], curves: dict[str, list | None],
+                budget: int) -> tuple[dict[str, list], dict[str, list]]:
+    """Fig. 5's curves: those of finished runs by algorithm (their mean and
+    spread are drawn), and each unfinished run's own, labelled with how far
+    it got. A seed that has just started would otherwise cut its algorithm's
+    mean down to the few steps every seed covers."""
+    groups: dict[str, list] = {}
+    partial: dict[str, list] = {}
+    for r in runs:
+        if not curves[r.name]:
+            continue
+        if finished(state[r.name], budget):
+            groups.setdefault(r.algo, []).append(curves[r.name])
+        else:
+            partial[f"{r.name} ({state[r.name]['steps']:,} steps, unfinished)"] = curves[r.name]
+    return groups, partial
+
+
 def report(root: Path, out: Path, budget: int) -> dict:
     """Fig. 5 curves and Fig. 6 bars per scene, Tables II and III beside the
     paper's, unseen layouts and the joint run: `out/report.md` + figures +
@@ -453,10 +471,7 @@ def report(root: Path, out: Path, budget: int) -> dict:
     compared = ("main", "baseline")
     for scene in SCENES:
         main = [r for r in runs if r.group == "main" and r.env == scene]
-        groups = {}
-        for r in main:
-            if curves[r.name]:
-                groups.setdefault(r.algo, []).append(curves[r.name])
+        groups, partial = fig5_groups(main, state, curves, budget)
         lost = [r.name for r in main if state[r.name]["steps"] > 0 and curves[r.name] is None]
         figure = out / f"curves-{scene}.png"
         keep = bool(lost) and figure.is_file()   # never redrawn with fewer runs than it was drawn from
@@ -464,7 +479,7 @@ def report(root: Path, out: Path, budget: int) -> dict:
             flat = {f"{p} (test)": tests[f"{p}-{scene}"][(scene, 0)]["success_rate"] for p in BASELINES
                     if (scene, 0) in tests[f"{p}-{scene}"]}
             curves_figure(groups, figure, "success rate (40 episodes)",
-                          f"Fig. 5: evaluations during training, scene {scene} (budget {budget:,})", flat)
+                          f"Fig. 5: evaluations during training, scene {scene} (budget {budget:,})", flat, partial)
         if figure.is_file():
             lines += [f"![curves {scene}]({figure.name})", ""]
         if lost:

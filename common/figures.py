@@ -47,9 +47,11 @@ def seed_spread(runs: list[list[tuple[int, float]]]) -> tuple[np.ndarray, np.nda
 
 
 def curves_figure(groups: dict[str, list[list[tuple[int, float]]]], out: Path, ylabel: str, title: str,
-                  baselines: dict[str, float] | None = None) -> None:
+                  baselines: dict[str, float] | None = None,
+                  partial: dict[str, list[tuple[int, float]]] | None = None) -> None:
     """Training curves (paper Fig. 5): per group the mean over its runs, with
-    the min-max spread shaded (`seed_spread`); baselines (greedy, say) as
+    the min-max spread shaded (`seed_spread`); `partial` runs (unfinished)
+    each as a thin dashed line of their own; baselines (greedy, say) as
     dashed horizontal lines."""
     fig, ax = plt.subplots(figsize=(8, 5))
     for label, value in (baselines or {}).items():
@@ -63,6 +65,9 @@ def curves_figure(groups: dict[str, list[list[tuple[int, float]]]], out: Path, y
         ax.plot(steps, mean, label=f"{label} (n={len(runs)})")
         if len(runs) > 1:
             ax.fill_between(steps, low, high, alpha=0.2)
+    for label, curve in sorted((partial or {}).items()):
+        steps, values = zip(*sorted(curve))
+        ax.plot(steps, values, ls="--", lw=1, marker=".", ms=5, label=label)
     ax.set_xlabel("env steps")
     ax.set_ylabel(ylabel)
     ax.set_title(title)

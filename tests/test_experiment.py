@@ -51,6 +51,29 @@ def test_fig5_averages_seeds_that_evaluated_near_not_at_the_same_steps():
     assert len(seed_spread([a, []])[0]) == 0 and len(seed_spread([a, [(20000, 1.0)]])[0]) == 0
 
 
+def test_fig5_averages_finished_seeds_and_draws_unfinished_ones_apart(tmp_path):
+    """A seed that has just started must not cut its algorithm's mean down
+    to its few steps: finished runs are averaged, the others drawn alone."""
+    from navctl.experiment import fig5_groups, protocol
+
+    runs = [r for r in protocol() if r.name in ("htaradrq-A-s0", "htaradrq-A-s1", "htaradrq-A-s2", "drq-A-s0")]
+    done = {"complete": True, "group": "main", "steps": 1000}
+    state = {"htaradrq-A-s0": done, "drq-A-s0": done, "htaradrq-A-s1": {**done, "complete": False, "steps": 600},
+             "htaradrq-A-s2": {**done, "complete": False, "steps": 0}}
+    full, started = [(500, 0.4), (1000, 0.9)], [(500, 0.2)]
+    curves = {"htaradrq-A-s0": full, "drq-A-s0": full, "htaradrq-A-s1": started, "htaradrq-A-s2": None}
+    groups, partial = fig5_groups(runs, state, curves, budget=1000)
+    assert groups == {"htaradrq": [full], "drq": [full]}
+    assert partial == {"htaradrq-A-s1 (600 steps, unfinished)": started}
+    # at a larger budget nothing is finished: every run with a curve is drawn alone
+    groups, partial = fig5_groups(runs, state, curves, budget=2000)
+    assert groups == {} and len(partial) == 3
+    from navctl.common.figures import curves_figure
+
+    curves_figure(groups, tmp_path / "f.png", "success", "t", {"greedy": 0.3}, partial)
+    assert (tmp_path / "f.png").stat().st_size > 10_000
+
+
 def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_tests(tmp_path):
     root, kept = tmp_path / "paper", tmp_path / "r" / "results.json"   # the report's record, written below
     args = ["experiment", "run", "--root", str(root), "--actors", "1", "--test-episodes", "3", "--record", str(kept)]
