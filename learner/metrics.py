@@ -13,6 +13,25 @@ from typing import Any, Callable
 from navctl.common.baselines import EvalResult
 
 
+class RecentRate:
+    """Env steps per second over the last `window_s` seconds, for progress
+    lines and their ETA. Ten seconds between lines hold one or two of an
+    actor's 32-64-step batches, so a rate over just that gap jumps by a
+    factor of two from line to line; the seed phase, faster than the rest,
+    leaves the window after `window_s`."""
+
+    def __init__(self, window_s: float = 300.0):
+        self.window_s = window_s
+        self.samples: deque[tuple[float, int]] = deque()
+
+    def add(self, t: float, steps: int) -> float:
+        self.samples.append((t, steps))
+        while len(self.samples) > 2 and t - self.samples[1][0] >= self.window_s:
+            self.samples.popleft()
+        (t0, s0), (t1, s1) = self.samples[0], self.samples[-1]
+        return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
+
+
 class Metrics:
     def __init__(self, out: Path, total: int, log: Callable[[str], None] = print, every_s: float = 10.0):
         from torch.utils.tensorboard import SummaryWriter
@@ -27,7 +46,7 @@ class Metrics:
         self.n_updates = 0
         self.t0 = self.t_last = time.perf_counter()
         self.updates_last = 0
-        self.step_last = 0
+        self.rate = RecentRate()  # its first sample: where the run starts (or resumes)
 
     def write(self, kind: str, step: int, values: dict[str, Any], tag: str | None = None) -> None:
         """One record of `kind`; its numbers also go to TensorBoard under `tag` (default: the kind)."""
@@ -53,8 +72,8 @@ class Metrics:
             return
         dt = now - self.t_last
         ups = (self.n_updates - self.updates_last) / max(dt, 1e-9)
-        steps_per_s = (step - self.step_last) / max(dt, 1e-9)  # recent rate: the seed phase is faster
-        self.t_last, self.updates_last, self.step_last = now, self.n_updates, step
+        steps_per_s = self.rate.add(now, step)
+        self.t_last, self.updates_last = now, self.n_updates
         n = len(self.recent)
         success = self.recent.count("arrival") / n
         crash = self.recent.count("crash") / n

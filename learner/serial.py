@@ -12,6 +12,7 @@ episode with exactly the saved counters.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -53,7 +54,7 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
     c = algo.counters
     next_eval = state.get("next_eval", cfg.eval_every)
     next_ckpt = (c.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    metrics.step_last = c.env_steps
+    metrics.rate.add(time.perf_counter(), c.env_steps)  # the rate counts from here, not from step 0
 
     def mode() -> tuple[str, float]:
         return ("random" if c.env_steps < cfg.seed_steps else "explore"), algo.epsilon()

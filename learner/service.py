@@ -40,7 +40,7 @@ from navctl.common.baselines import EvalResult
 from navctl.common.config import TrainConfig
 from navctl.learner.core import HTARADrQ
 from navctl.learner.ingest import Ingest, RateLimiter
-from navctl.learner.metrics import Metrics, evaluated_boundaries
+from navctl.learner.metrics import Metrics, RecentRate, evaluated_boundaries
 
 FREE_CREDIT = 1_000_000  # what "no limit" looks like to an actor
 
@@ -295,7 +295,8 @@ class Learner:
         self.log(f"learner of run {opts.run!r} ({self.cfg.algo.name}) up, " + (", ".join(where) or "on its config's bus"))
         t_last = t_log = t_ckpt = time.monotonic()
         u_last, s_last = sum(c.sub_updates), c.env_steps
-        s_log = c.env_steps
+        rate = RecentRate()
+        rate.add(t_log, c.env_steps)
         seen: dict[str, tuple[int, int]] = {}
         final_eval = self.cfg.total_steps // self.cfg.eval_every * self.cfg.eval_every
         last_eval, budget_end = -1, None
@@ -326,8 +327,8 @@ class Learner:
                     metrics.eval(r.step, EvalResult(r.episodes, r.success_rate, r.collision_rate, r.timeout_rate,
                                                     crash, r.mean_return, r.mean_steps, []), env=r.env)
                 if now - t_log >= opts.log_every_s:
-                    self._progress(st, (c.env_steps - s_log) / (now - t_log), metrics, seen)
-                    t_log, s_log = now, c.env_steps
+                    self._progress(st, rate.add(now, c.env_steps), metrics, seen)
+                    t_log = now
                 if now - t_ckpt >= opts.checkpoint_every_s:
                     t_ckpt = now
                     self.want_checkpoint.set()
@@ -336,8 +337,7 @@ class Learner:
             for t in threads:
                 t.join(timeout=60)
             if self.error is None:
-                now = time.monotonic()
-                self._progress(self.status(0.0, 0.0), (c.env_steps - s_log) / max(now - t_log, 1e-9), metrics, seen)
+                self._progress(self.status(0.0, 0.0), rate.add(time.monotonic(), c.env_steps), metrics, seen)
                 self._save()
                 self.log(f"checkpoint at step {c.env_steps}, weights v{c.version} -> {checkpoint.resolve(opts.out)}")
             token.undeclare()

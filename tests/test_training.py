@@ -217,3 +217,17 @@ def test_sigint_checkpoints_and_resume_continues(tmp_path):
         refused = subprocess.run([NAVCTL, "train", "--serial", "--resume", "--out", str(run), flag, value],
                                  capture_output=True, text=True, timeout=120)
         assert refused.returncode == 2 and says in refused.stderr, refused.stderr
+
+
+def test_progress_rate_is_steady_over_its_window_and_forgets_the_seed_phase():
+    """Batches of 64 steps every 10-20 s: the rate over one 10 s gap jumps
+    between 0 and 6.4 steps/s; over the window it is the true 3.2."""
+    from navctl.learner.metrics import RecentRate
+
+    rate = RecentRate(window_s=300.0)
+    assert rate.add(0.0, 1000) == 0.0  # one sample: no rate yet
+    assert rate.add(10.0, 3000) == 200.0  # the seed phase, fast
+    seen = [rate.add(10.0 + 10 * i, 3000 + 64 * (i // 2)) for i in range(1, 200)]
+    late = seen[60:]
+    assert all(abs(r - 3.2) < 0.15 for r in late), (min(late), max(late))
+    assert len(rate.samples) <= 32  # old samples leave the window
