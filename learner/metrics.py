@@ -33,7 +33,8 @@ class RecentRate:
 
 
 class Metrics:
-    def __init__(self, out: Path, total: int, log: Callable[[str], None] = print, every_s: float = 10.0):
+    def __init__(self, out: Path, total: int, log: Callable[[str], None] = print, every_s: float = 10.0,
+                 start_step: int = 0):
         from torch.utils.tensorboard import SummaryWriter
 
         self.out = Path(out)
@@ -46,7 +47,8 @@ class Metrics:
         self.n_updates = 0
         self.t0 = self.t_last = time.perf_counter()
         self.updates_last = 0
-        self.rate = RecentRate()  # its first sample: where the run starts (or resumes)
+        self.rate = RecentRate()
+        self.rate.add(self.t0, start_step)  # a resumed run's rate counts from where it resumed
 
     def write(self, kind: str, step: int, values: dict[str, Any], tag: str | None = None) -> None:
         """One record of `kind`; its numbers also go to TensorBoard under `tag` (default: the kind)."""

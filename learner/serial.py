@@ -12,7 +12,6 @@ episode with exactly the saved counters.
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 from typing import Callable
 
@@ -47,14 +46,13 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
     log(algo.replay.describe())
     env = UAVNavEnv(env_name, height=cfg.height, width=cfg.width)
     eval_env = UAVNavEnv(env_name, height=cfg.height, width=cfg.width)
-    metrics = Metrics(out, total=cfg.total_steps, log=log)
+    metrics = Metrics(out, total=cfg.total_steps, log=log, start_step=algo.counters.env_steps)
     agent = algo.make_agent(seed)
     if "agent_rng" in state:
         agent.rng.bit_generator.state = state["agent_rng"]
     c = algo.counters
     next_eval = state.get("next_eval", cfg.eval_every)
     next_ckpt = (c.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    metrics.rate.add(time.perf_counter(), c.env_steps)  # the rate counts from here, not from step 0
 
     def mode() -> tuple[str, float]:
         return ("random" if c.env_steps < cfg.seed_steps else "explore"), algo.epsilon()
