@@ -385,10 +385,13 @@ def _mean(values: list[float]) -> float | None:
 
 def _cell(ours: tuple[float | None, int, int], paper: float | None, percent: bool) -> str:
     """`ours` is (mean, seeds tested, seeds planned): a mean over fewer seeds
-    than the protocol's says so, so a one-seed figure never reads as three."""
+    than the protocol's says so, so a one-seed figure never reads as three.
+    A tested cell without a mean (Table II of runs that never crashed) reads
+    "no crash", apart from "-", not tested."""
     mean, done, planned = ours
     fmt = (lambda v: f"{100 * v:.0f} %") if percent else (lambda v: f"{v:.1f}")
-    mine = "-" if mean is None else fmt(mean) + (f" [{done} of {planned} seeds]" if done < planned else "")
+    mine = "-" if not done else ("no crash" if mean is None else fmt(mean)) + (
+        f" [{done} of {planned} seeds]" if done < planned else "")
     return mine if paper is None else f"{mine} ({paper}{' %' if percent else ''})"
 
 

@@ -8,7 +8,7 @@ import os
 
 import pytest
 
-from navctl.experiment import TABLE_III, protocol
+from navctl.experiment import TABLE_III, _cell, protocol
 from test_cli import navctl
 
 
@@ -29,6 +29,13 @@ def test_the_protocol_holds_the_papers_runs():
     baselines = [r for r in runs.values() if r.group == "baseline"]
     assert {(r.algo, r.env) for r in baselines} == {(p, e) for p in ("random", "greedy") for e in "ABC"}
     assert not any(r.trains for r in baselines) and runs["greedy-A"].tests == runs["htaradrq-A-s0"].tests
+
+
+def test_table_cells_tell_untested_from_never_crashed_and_name_missing_seeds():
+    assert _cell((None, 0, 1), 81, False) == "- (81)"                   # not tested yet
+    assert _cell((None, 1, 1), 81, False) == "no crash (81)"            # tested, no collision episode
+    assert _cell((12.44, 1, 3), None, False) == "12.4 [1 of 3 seeds]"
+    assert _cell((0.97, 3, 3), 72, True) == "97 % (72 %)"
 
 
 def test_fig5_averages_seeds_that_evaluated_near_not_at_the_same_steps():
@@ -126,7 +133,7 @@ def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_test
     not_finished = text.split("Not finished")[1]
     assert "sac-B-s0" not in not_finished and "greedy-B" not in not_finished and "greedy-A" in not_finished
     crash = greedy["mean_collision_steps"]
-    assert f"| greedy | - | {'-' if crash is None else f'{crash:.1f}'} | - |" in text   # Table II, no paper row
+    assert f"| greedy | - | {'no crash' if crash is None else f'{crash:.1f}'} | - |" in text   # Table II, no paper row
     bad = navctl("experiment", "run", "--root", str(root), "--only", "nope-A-s0", check=False)
     assert bad.returncode == 2 and "not in the protocol" in bad.stderr
     _a_new_machine_reports_and_runs_from_the_record(tmp_path, kept, first + 300, text)
