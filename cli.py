@@ -12,23 +12,23 @@ from typing import Optional
 
 import typer
 
-from navctl.clikit import ConnectOpt, ZenohConfigOpt
+from navctl.clikit import ConnectOpt, ZenohConfigOpt, command_group
 from navctl.clikit import default_connect as _default_connect
 from navctl.clikit import fail as _fail
 from navctl.clikit import stop_on_signals as _stop_on_signals
 from navctl.clikit import write_json as _write_json
 from navctl.deploy.commands import deploy_app
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_show_locals=False,
-                  help="navctl: train HTARADrQ UAV navigation policies and fly them.")
-env_app = typer.Typer(no_args_is_help=True, help="The pybullet UAV environments (scenes A, B, C).")
-bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks: print figures, optionally write JSON.")
-plot_app = typer.Typer(no_args_is_help=True, help="Figures of the paper from runs and evaluations (PNG).")
+app = command_group("navctl: train HTARADrQ UAV navigation policies and fly them.", add_completion=False,
+                    pretty_exceptions_show_locals=False)
+env_app = command_group("The pybullet UAV environments (scenes A, B, C).")
+bench_app = command_group("Benchmarks: print figures, optionally write JSON.")
+plot_app = command_group("Figures of the paper from runs and evaluations (PNG).")
 app.add_typer(env_app, name="env")
 app.add_typer(bench_app, name="bench")
 app.add_typer(plot_app, name="plot")
 app.add_typer(deploy_app, name="deploy")
-experiment_app = typer.Typer(no_args_is_help=True, help="The paper's experiments on A, B, C: one resumable protocol.")
+experiment_app = command_group("The paper's experiments on A, B, C: one resumable protocol.")
 app.add_typer(experiment_app, name="experiment")
 
 EnvOpt = typer.Option("A", "--env", "-e", help="scene: A, B, C, open (or its name / gymnasium id)")
@@ -307,7 +307,7 @@ def _train_distributed(cfg, envs: list[str], out: Path, seed: int, resume: bool,
         thread.join(timeout=60)
 
 
-learner_app = typer.Typer(no_args_is_help=True, help="The central learner of distributed training.")
+learner_app = command_group("The central learner of distributed training.")
 app.add_typer(learner_app, name="learner")
 
 
@@ -773,7 +773,7 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                    group: Optional[str] = typer.Option(None, help="main, ablation, joint or baseline"),
                    actors: int = typer.Option(2, "--actors", min=1, help="actor processes per run"),
                    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="runs trained at the same time, "
-                                            "each logging to ROOT/<name>.log"),
+                                            "each logging to ROOT/NAME.log"),
                    episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene"),
                    hours: Optional[float] = typer.Option(None, min=0.0001, help="wall-clock limit: then every run "
                                                          "checkpoints and stops, as on Ctrl-C"),
@@ -860,7 +860,7 @@ def export(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c", help=
 @app.command()
 def demo(out: Path = typer.Option(Path("runs/demo"), "--out"),
          episodes: int = typer.Option(20, min=1)) -> None:
-    """The README's main job for now: every scene flown by the greedy and the
+    """The quick look (`make demo`): every scene flown by the greedy and the
     random baseline, with a picture of each scene."""
     from navctl.common.baselines import make_baseline, run_episodes
     from navctl.common.scenes import SCENES

@@ -9,6 +9,15 @@ from typing import Optional
 
 import typer
 
+def command_group(help: str, **kwargs) -> typer.Typer:
+    """A `navctl` command group. Markdown help: with typer's default (rich)
+    markup the command listings keep the docstrings' line breaks, so every
+    summary came out broken mid-sentence; markdown joins them (and renders
+    `code`; a `<placeholder>` would be read as HTML, so help texts write
+    NAME instead)."""
+    return typer.Typer(no_args_is_help=True, rich_markup_mode="markdown", help=help, **kwargs)
+
+
 ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint(s) to connect to, e.g. tcp/HOST:7447")
 ZenohConfigOpt = typer.Option(None, "--zenoh-config", help="a Zenoh config file (auth, TLS, access control)")
 

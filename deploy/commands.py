@@ -9,10 +9,11 @@ from typing import Optional
 
 import typer
 
-from navctl.clikit import ConnectOpt, ZenohConfigOpt, default_connect, fail, stop_on_signals, write_json
+from navctl.clikit import (ConnectOpt, ZenohConfigOpt, command_group, default_connect, fail, stop_on_signals,
+                           write_json)
 
-deploy_app = typer.Typer(no_args_is_help=True, help="Fly a trained policy: pilot, MAVLink bridge, simulated "
-                                                    "vehicle, ground control, flight recorder.")
+deploy_app = command_group("Fly a trained policy: pilot, MAVLink bridge, simulated vehicle, ground control, "
+                           "flight recorder.")
 VehicleOpt = typer.Option(..., "--vehicle", help="the vehicle's id on the bus")
 ListenOpt = typer.Option([], "--listen", help="Zenoh endpoint(s) to listen on as well")
 
@@ -215,7 +216,7 @@ def goal_cmd(xy: str = typer.Argument(..., help="X,Y in metres (ENU, the vehicle
 
 @deploy_app.command()
 def fly(env: str = typer.Option("B", "--env"), checkpoint_path: Optional[Path] = typer.Option(
-            None, "--checkpoint", "-c", help="default: models/htaradrq-<env>-cpu (else models/htaradrq-A-cpu)"),
+            None, "--checkpoint", "-c", help="default: models/htaradrq-ENV-cpu (else models/htaradrq-A-cpu)"),
         seed: int = typer.Option(0, help="the episode (start and goal) to fly"),
         autopilot: str = typer.Option("px4", help="px4 or ardupilot conventions for the simulated autopilot"),
         runtime: str = typer.Option("torch", help="torch, or onnx (pass the .onnx file as --checkpoint)"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -85,3 +86,19 @@ def test_plot_bars_takes_labels(tmp_path):
     assert png.read_bytes()[:4] == b"\x89PNG"
     proc = navctl("plot", "bars", str(greedy), "--label", "one", "--label", "two", "--out", str(png), check=False)
     assert proc.returncode == 2 and "2 --label for 1 files" in proc.stderr
+
+
+def test_help_lists_every_command_with_its_summary_unbroken():
+    """The listings join a docstring's wrapped lines (typer's rich markup kept
+    them, and every summary broke mid-sentence)."""
+    def listing(*group: str) -> list[str]:
+        proc = subprocess.run([NAVCTL, *group, "--help"], capture_output=True, text=True, timeout=60,
+                              env={**os.environ, "COLUMNS": "200"})
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout.splitlines()
+
+    assert any("train " in line and "local actor processes over a loopback Zenoh bus (no router)" in line
+               for line in listing())
+    assert any("fly " in line and "simulated sensors -> bus -> pilot -> bus -> bridge -> MAVLink" in line
+               for line in listing("deploy"))
+    assert any("each logging to ROOT/NAME.log" in line for line in listing("experiment", "run"))
