@@ -526,7 +526,8 @@ def report(root: Path, out: Path, budget: int) -> dict:
                              f"{100 * d['success_rate']:.0f} % | {100 * d['collision_rate']:.0f} % | "
                              f"{100 * d['timeout_rate']:.0f} % |")
     missing = [n for n, st in state.items() if not finished(st, budget)]
-    lines += ["", f"Not finished at this budget ({len(missing)} of {len(runs)}): " + (", ".join(missing) or "none"), ""]
+    got = [f"{n} ({state[n]['steps']:,} steps)" if state[n]["steps"] else n for n in missing]
+    lines += ["", f"Not finished at this budget ({len(missing)} of {len(runs)}): " + (", ".join(got) or "none"), ""]
     if from_record:
         lines += [f"Taken from the record (results.json), as {root} holds less of them: " + ", ".join(from_record), ""]
     (out / "report.md").write_text("\n".join(lines))

@@ -216,7 +216,7 @@ def test_report_draws_attention_and_fills_tables_from_tested_runs(tmp_path):
     assert f"| ✓ | ✓ | ✓ | ✓ | {100 * success:.0f} % [1 of 3 seeds] (87 %) |" in text
     for moment in ("straight", "turn", "near"):
         assert (tmp_path / "r" / f"attention-A-{moment}.png").stat().st_size > 1000
-    assert "htaradrq-A-s0" in text.split("Not finished")[1], "its unseen-layout tests are still missing"
+    assert "htaradrq-A-s0 (100,000 steps)" in text.split("Not finished")[1], "its unseen-layout tests are missing"
 
 
 @pytest.mark.parametrize("how", ["sigint", "hours"])
