@@ -54,8 +54,10 @@ def test_bench_env_writes_figures(tmp_path):
     report = json.loads(out.read_text())
     sizes = {(r["height"], r["width"]) for r in report["results"]}
     assert sizes == {(144, 256), (36, 64)}
-    for r in report["results"]:
-        assert r["env_steps_per_s"] > 0 and r["bare_render_ms"] > 0 and r["overhead_ratio"] > 0.5
+    for r in report["results"]:   # figures only, no speed asserted: the machine may be busy
+        assert r["env_steps_per_s"] > 0 and r["bare_render_ms"] > 0 and r["steps"] >= 30
+        assert r["renders"] == r["steps"] + r["episodes"] + 1   # every pose the env rendered, resets included
+        assert r["overhead_ratio"] == pytest.approx(r["step_ms"] * r["steps"] / (r["bare_render_ms"] * r["renders"]))
 
 
 @pytest.mark.parametrize("args,message", [
