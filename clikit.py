@@ -9,6 +9,7 @@ from typing import Optional
 
 import typer
 
+
 def command_group(help: str, **kwargs) -> typer.Typer:
     """A `navctl` command group. Markdown help: with typer's default (rich)
     markup the command listings keep the docstrings' line breaks, so every

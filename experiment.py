@@ -390,8 +390,10 @@ def _cell(ours: tuple[float | None, int, int], paper: float | None, percent: boo
     "no crash", apart from "-", not tested."""
     mean, done, planned = ours
     fmt = (lambda v: f"{100 * v:.0f} %") if percent else (lambda v: f"{v:.1f}")
-    mine = "-" if not done else ("no crash" if mean is None else fmt(mean)) + (
-        f" [{done} of {planned} seeds]" if done < planned else "")
+    if not done:
+        mine = "-"
+    else:
+        mine = ("no crash" if mean is None else fmt(mean)) + (f" [{done} of {planned} seeds]" if done < planned else "")
     return mine if paper is None else f"{mine} ({paper}{' %' if percent else ''})"
 
 
