@@ -299,6 +299,9 @@ PAPER_TABLE_III = dict(zip(TABLE_III.values(), ((72, 71, 75), (74, 75, 78), (78,
                                                 (77, 79, 81), (87, 84, 88))))
 
 
+RATES = ("success_rate", "collision_rate", "timeout_rate")   # a test's outcomes, Fig. 6's bars
+
+
 def _tests(root: Path, spec: RunSpec) -> dict[tuple[str, int], dict]:
     folder = root / spec.name
     return {(s, k): json.loads(test_file(folder, s, k).read_text()) for s, k in spec.tests if _tested(folder, s, k)}
@@ -354,7 +357,7 @@ def recorded(path: Path, budget: int | None = None) -> dict[str, Recorded]:
             tests = {}
             for key, test in doc.get("tests", {}).get(name, {}).items():
                 scene, _, layout = key.partition("/")
-                for k in ("success_rate", "collision_rate", "timeout_rate"):
+                for k in RATES:
                     _number(test.get(k), f"{name}'s {k} on {key}")
                 if test.get("mean_collision_steps", 0) is not None:   # Table II's; None: no crash
                     _number(test.get("mean_collision_steps"), f"{name}'s mean_collision_steps on {key}")
@@ -395,6 +398,15 @@ def _cell(ours: tuple[float | None, int, int], paper: float | None, percent: boo
     else:
         mine = ("no crash" if mean is None else fmt(mean)) + (f" [{done} of {planned} seeds]" if done < planned else "")
     return mine if paper is None else f"{mine} ({paper}{' %' if percent else ''})"
+
+
+def _outcomes_cell(docs: list[dict], planned: int) -> str:
+    """Fig. 6's bars as figures, "97 / 3 / 0 %", mean over the seeds tested
+    (said when fewer than planned, as `_cell` does); "-": not tested."""
+    if not docs:
+        return "-"
+    rates = " / ".join(f"{100 * _mean([d[k] for d in docs]):.0f}" for k in RATES)
+    return f"{rates} %" + (f" [{len(docs)} of {planned} seeds]" if len(docs) < planned else "")
 
 
 def _attention(root: Path, out: Path, tests: dict, drawable: set[str]) -> list[str]:
@@ -472,7 +484,7 @@ def report(root: Path, out: Path, budget: int) -> dict:
              "training budget); ours: pybullet scenes, 36x64 frames, the distributed trainer, 100 test episodes "
              "per scene with random start and goal (the same episodes for every policy), mean over seeds (3 for "
              "htaradrq and drq on A, 1 elsewhere).", ""]
-    bars = []
+    bars, outcomes = [], {}
     compared = ("main", "baseline")
     for scene in SCENES:
         main = [r for r in runs if r.group == "main" and r.env == scene]
@@ -492,12 +504,12 @@ def report(root: Path, out: Path, budget: int) -> dict:
                       + ("this figure is the one an earlier report drew with them." if keep else
                          "they are not in this figure."), ""]
         for algo in BASELINES + ALGOS:
-            docs = [tests[r.name][(scene, 0)] for r in runs if r.group in compared and r.env == scene
-                    and r.algo == algo and (scene, 0) in tests[r.name]]
+            planned = [r for r in runs if r.group in compared and r.env == scene and r.algo == algo]
+            docs = [tests[r.name][(scene, 0)] for r in planned if (scene, 0) in tests[r.name]]
+            outcomes[algo, scene] = (docs, len(planned))
             if docs:
                 bars.append({"env": scene, "label": f"{algo} (n={len(docs)})",
-                             **{k: _mean([d[k] for d in docs]) for k in ("success_rate", "collision_rate",
-                                                                        "timeout_rate")}})
+                             **{k: _mean([d[k] for d in docs]) for k in RATES}})
     if bars:
         outcome_bars(bars, out / "outcomes.png", "Fig. 6: test episodes by outcome")
         lines += ["![outcomes](outcomes.png)", ""]
@@ -508,7 +520,11 @@ def report(root: Path, out: Path, budget: int) -> dict:
         vals = [tests[r.name][(scene, 0)][key] for r in planned if (scene, 0) in tests[r.name]]
         return _mean([v for v in vals if v is not None]), len(vals), len(planned)
 
-    lines += ["## Table II: flight steps of collision episodes", "", "| algorithm | A | B | C |", "|---|---|---|---|"]
+    lines += ["## Fig. 6 in numbers: success / collision / timeout of the test episodes", "",
+              "| algorithm | A | B | C |", "|---|---|---|---|"]
+    for algo in BASELINES + ALGOS:
+        lines.append(f"| {algo} | " + " | ".join(_outcomes_cell(*outcomes[algo, s]) for s in SCENES) + " |")
+    lines += ["", "## Table II: flight steps of collision episodes", "", "| algorithm | A | B | C |", "|---|---|---|---|"]
     for algo in BASELINES + ALGOS:
         paper = PAPER_TABLE_II.get(algo, (None,) * len(SCENES))
         lines.append(f"| {algo} | " + " | ".join(_cell(mean_of(algo, s, "mean_collision_steps"), paper[i], False)

@@ -214,6 +214,9 @@ def test_report_draws_attention_and_fills_tables_from_tested_runs(tmp_path):
     success = json.loads((run / "test-A.json").read_text())["success_rate"]
     # one of htaradrq's three seeds on A: the cell says so
     assert f"| ✓ | ✓ | ✓ | ✓ | {100 * success:.0f} % [1 of 3 seeds] (87 %) |" in text
+    test = json.loads((run / "test-A.json").read_text())
+    rates = " / ".join(f"{100 * test[k]:.0f}" for k in ("success_rate", "collision_rate", "timeout_rate"))
+    assert f"| htaradrq | {rates} % [1 of 3 seeds] | - | - |" in text.split("## Fig. 6 in numbers")[1]
     for moment in ("straight", "turn", "near"):
         assert (tmp_path / "r" / f"attention-A-{moment}.png").stat().st_size > 1000
     assert "htaradrq-A-s0 (100,000 steps)" in text.split("Not finished")[1], "its unseen-layout tests are missing"
