@@ -37,6 +37,20 @@ def test_a_shipped_model_beats_greedy_on_its_scene(name, make_env):
     assert learned.success_rate >= 0.8
 
 
+@pytest.mark.parametrize("name", SHIPPED)
+def test_a_shipped_models_record_is_what_eval_measures(name, make_env):
+    """EVAL.json's figure is what `navctl eval` gives on its test episodes.
+    Within two episodes of 100: another convolution kernel (the channels-last
+    encoder, or another CPU's) sums in another order and can flip a near miss,
+    as it flipped one episode each on A and B."""
+    folder = MODELS / name
+    record = json.loads((folder / "EVAL.json").read_text())
+    agent = checkpoint.load_agent(folder)
+    env = make_env(record["env"], height=agent.cfg.height, width=agent.cfg.width)
+    measured = run_episodes(env, AgentPolicy(agent), record["episodes"], seed=record["seed"])
+    assert abs(measured.success_rate - record["success_rate"]) <= 0.02, (measured.success_rate, record)
+
+
 def test_loading_a_policy_leaves_the_process_on_one_torch_thread():
     """Acting beside other busy processes with several torch threads was ~50x
     slower (see `checkpoint.load_agent`); a fresh process (not this one, whose
