@@ -49,7 +49,7 @@ def replay_split(run: str) -> dict:
     """Env steps each sub-policy flew over the whole run: its ring's `added`
     count in the newest checkpoint's replay."""
     with np.load(checkpoint.resolve(Path(run)) / "replay.npz") as z:
-        added = [int(z[f"sub{k}.added"]) for k in range(3) if f"sub{k}.added" in z.files]
+        added = [int(z[f"sub{k}.added"]) for k in range(len(z.files)) if f"sub{k}.added" in z.files]
     return {"run": run, "sub_added": added, "share": [round(a / sum(added), 3) for a in added]}
 
 
