@@ -83,10 +83,6 @@ class Supervisor:
                 p.kill()
                 p.join(5)
 
-    @property
-    def pids(self) -> dict[str, int | None]:
-        return {s.spec.actor: s.process.pid if s.process else None for s in self.slots}
-
 
 def actor_specs(run: str, envs: list[str], n: int, seed: int, connect: list[str], zenoh_config: str | None,
                 evaluators: bool, prefix: str = "actor") -> list[ActorSpec]:

@@ -120,7 +120,11 @@ def read_state(path: Path) -> dict[str, Any]:
 
 
 def config_of(path: Path) -> TrainConfig:
-    return TrainConfig.from_dict(read_state(path)["config"])
+    doc = read_state(path)
+    try:
+        return TrainConfig.from_dict(doc["config"])
+    except (KeyError, ValueError, TypeError) as e:   # TypeError: a value of the wrong type
+        raise CheckpointError(f"{doc['path']}/state.json holds no config this navctl reads: {e}") from None
 
 
 def load(path: Path, modules: dict[str, torch.nn.Module], optimizers: dict[str, torch.optim.Optimizer],

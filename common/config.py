@@ -130,7 +130,6 @@ class TrainConfig:
     eval_every: int = 5_000
     eval_episodes: int = 40
     checkpoint_every: int = 5_000
-    log_every: int = 1_000
 
     def validate(self) -> None:
         self.algo.validate()
@@ -165,16 +164,26 @@ class TrainConfig:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "TrainConfig":
-        d = {k: v for k, v in d.items() if k != "algo_name"}
-        known = {f.name for f in fields(TrainConfig)}
-        unknown = set(d) - known
+        """`to_dict`'s inverse, for config.json, checkpoints and the weights
+        message. ValueError naming what does not fit: a key unknown at any
+        level, or values `validate` refuses. `algo_name` (written for
+        readers) follows from `algo`; `log_every`, retired, is in the files
+        of runs made before 2026-12-16 and means nothing now."""
+        if not isinstance(d, dict) or not isinstance(d.get("net", {}), dict) or \
+                not isinstance(d.get("algo", {}), dict):
+            raise ValueError("a config is a mapping, with mappings under net and algo")
+        top = {k: v for k, v in d.items() if k not in ("algo_name", "log_every")}
+        net, algo = dict(top.pop("net", {})), top.pop("algo", {})
+        unknown = [prefix + k for prefix, given, cls in (("", top, TrainConfig), ("net.", net, NetConfig),
+                                                         ("algo.", algo, Switches))
+                   for k in given if k not in {f.name for f in fields(cls)}]
         if unknown:
             raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
-        net = d.pop("net", {})
-        algo = d.pop("algo", {})
         if "strides" in net:
             net["strides"] = tuple(net["strides"])
-        return TrainConfig(algo=Switches(**algo), net=NetConfig(**net), **d)
+        cfg = TrainConfig(algo=Switches(**algo), net=NetConfig(**net), **top)
+        cfg.validate()
+        return cfg
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)

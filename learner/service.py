@@ -243,14 +243,13 @@ class Learner:
                   last: dict[str, tuple[int, int]]) -> None:
         """One console line and one metrics record; episode outcomes come from
         the actors' cumulative stats (differences since the last line)."""
-        eps = wins = crashes = 0
+        eps = wins = 0
         for s in self.actor_stats.values():
             if s.role != "train":
                 continue
             e0, w0 = last.get(s.incarnation, (0, 0))
             eps, wins = eps + s.episodes - e0, wins + s.successes - w0
             last[s.incarnation] = (s.episodes, s.successes)
-            crashes += s.collisions
         success = wins / eps if eps else float("nan")
         ing = self.ingest.counts
         metrics.write("train", st.env_steps, {

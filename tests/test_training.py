@@ -137,6 +137,42 @@ def test_bad_checkpoints_are_refused_with_a_reason(tmp_path):
         checkpoint.resolve(tmp_path / "nothing")
 
 
+SHIPPED_A = Path(__file__).resolve().parent.parent / "models" / "htaradrq-A-cpu"
+
+
+@pytest.mark.parametrize("damage, match", [
+    (lambda c: c["net"].update(bogus=1), "unknown config keys: net.bogus"),
+    (lambda c: c["algo"].update(bogus=True), "unknown config keys: algo.bogus"),
+    (lambda c: c.update(bogus=1), "unknown config keys: bogus"),
+    (lambda c: c.update(net=[1]), "mappings under net and algo"),
+    (lambda c: c.update(batch_size="many"), "not supported"),   # a value of the wrong type
+    (lambda c: c.update(height=2), "too small for conv strides"),
+    (lambda c: c.pop("net"), None),   # a missing part is its default: loads (and the net then does not fit)
+])
+def test_a_checkpoint_whose_config_does_not_fit_is_refused_by_name(tmp_path, damage, match):
+    """The shipped A policy (whose state.json, from before 2026-12-16, holds
+    the retired `log_every`: it loads) with its config damaged one way."""
+    state = checkpoint.resolve(SHIPPED_A) / "state.json"
+    assert "log_every" in json.loads(state.read_text())["config"]
+    assert checkpoint.load_agent(SHIPPED_A).cfg.algo.name == "htaradrq"
+    bad = tmp_path / "bad"
+    shutil.copytree(SHIPPED_A, bad)
+    doc = json.loads(state.read_text())
+    damage(doc["config"])
+    text = json.dumps(doc)
+    (checkpoint.resolve(bad) / "state.json").write_text(text)
+    if match is None:
+        with pytest.raises(checkpoint.CheckpointError, match="does not fit"):
+            checkpoint.load_agent(bad)
+        return
+    with pytest.raises(checkpoint.CheckpointError, match=f"state.json holds no config this navctl reads: .*{match}"):
+        checkpoint.config_of(bad)
+    proc = subprocess.run([NAVCTL, "eval", "-c", str(bad), "--env", "A", "--episodes", "1"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2 and "holds no config" in proc.stderr and "Traceback" not in proc.stderr
+    assert (checkpoint.resolve(bad) / "state.json").read_text() == text, "the file is left as it was"
+
+
 def test_train_and_eval_from_the_command_line(tmp_path):
     run = tmp_path / "cli"
     sets = ["--set", "height=16", "--set", "width=24", "--set", "batch_size=8", "--set", "seed_steps=60",
