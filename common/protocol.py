@@ -23,6 +23,8 @@ from typing import Any, Callable
 import msgpack
 import numpy as np
 
+from navctl.common.config import TrainConfig
+
 SCHEMA_VERSION = 1
 ROOT = "navctl"
 MAX_MESSAGE_BYTES = 64 * 2 ** 20          # transitions, stats, status
@@ -679,7 +681,16 @@ def _check_control(m: Control) -> None:
 
 
 def _check_weights(m: Weights) -> None:
+    """Tensors that lie inside their blob, and a config this navctl can build
+    networks from (a learner of another navctl version may send keys this one
+    does not know), of the algorithm the message names."""
     _check_safetensors(m.tensors)
+    try:
+        algo = TrainConfig.from_dict(json.loads(m.config)).algo.name
+    except (ValueError, TypeError) as e:   # JSONDecodeError is a ValueError; TypeError: a mistyped value
+        raise ProtocolError(f"weights: config is not one this navctl reads ({e})") from None
+    if algo != m.algo:
+        raise ProtocolError(f"weights: config trains {algo}, the message says {m.algo}")
 
 
 def _check_safetensors(data: bytes) -> None:

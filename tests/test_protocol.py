@@ -98,6 +98,13 @@ def bad_payloads() -> list[tuple[str, bytes, str, str]]:
              ("wrong kind", P.encode(stats()), "experience", "expected a experience"),
              ("bad weights blob", P.encode(P.Weights(1, "drq", "{}", b"\x10" + b"\x00" * 20)), "weights",
               "safetensors")]
+    w = weights()
+    for label, config, match in (("config not json", "{", "config is not one this navctl reads"),
+                                 ("config of a newer navctl", w.config.replace('"filters"', '"bogus": 1, "filters"'),
+                                  "unknown config keys: net.bogus"),
+                                 ("config of another algo", w.config.replace('"augment": true', '"augment": false'),
+                                  "config trains sac, the message says drq")):
+        cases.append((label, P.encode(P.Weights(w.version, w.algo, config, w.tensors)), "weights", match))
 
     def variant(label: str, match: str, **changes):
         body = {**good, **changes}
