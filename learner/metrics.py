@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from collections import deque
 from pathlib import Path
 from typing import Any, Callable
@@ -32,13 +33,27 @@ class RecentRate:
         return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
 
 
+def _append_lines(path: Path):
+    """`path` opened to append lines. A run killed mid-write (SIGKILL, the
+    OOM killer) leaves a last line without its newline; it is closed first,
+    so the resumed run's first record starts a line of its own instead of
+    merging with the torn one."""
+    f = path.open("a")
+    if f.tell() > 0:
+        with path.open("rb") as r:
+            r.seek(-1, 2)
+            if r.read(1) != b"\n":
+                f.write("\n")
+    return f
+
+
 class Metrics:
     def __init__(self, out: Path, total: int, log: Callable[[str], None] = print, every_s: float = 10.0,
                  start_step: int = 0):
         from torch.utils.tensorboard import SummaryWriter
 
         self.out = Path(out)
-        self.file = (self.out / "metrics.jsonl").open("a")
+        self.file = _append_lines(self.out / "metrics.jsonl")
         self.tb = SummaryWriter(str(self.out / "tb"))
         self.total, self.log, self.every_s = total, log, every_s
         self.recent: deque[str] = deque(maxlen=50)
@@ -109,7 +124,21 @@ def _evals(run: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     if not meta_file.is_file() or not metrics_file.is_file():
         raise ValueError(f"{run} is not a training run (no run.json / metrics.jsonl)")
     meta = json.loads(meta_file.read_text())
-    records = [json.loads(line) for line in metrics_file.read_text().splitlines()]
+    records, torn = [], 0
+    for line in metrics_file.read_text(errors="replace").splitlines():
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+        except ValueError:
+            r = None
+        if isinstance(r, dict):
+            records.append(r)
+        else:
+            torn += 1
+    if torn:   # one record lost is better than a run's whole curve
+        warnings.warn(f"{metrics_file}: skipped {torn} line(s) that are no JSON record (a write cut short "
+                      f"by a kill?)", stacklevel=2)
     return meta, [{"env": meta.get("env"), **r} for r in records if r.get("kind") == "eval"]
 
 

@@ -255,6 +255,26 @@ def test_sigint_checkpoints_and_resume_continues(tmp_path):
         assert refused.returncode == 2 and says in refused.stderr, refused.stderr
 
 
+def test_a_metrics_line_torn_by_a_kill_costs_that_record_not_the_curve(tmp_path):
+    """A kill mid-write leaves a last line without its newline: the resumed
+    run's records start a line of their own, and the curve keeps every
+    evaluation but the torn one, with a warning that says so."""
+    from navctl.learner.metrics import Metrics, eval_curve
+
+    (tmp_path / "run.json").write_text(json.dumps({"algo": "drq", "env": "A", "seed": 0}))
+    first = Metrics(tmp_path, total=100, log=quiet)
+    first.write("eval", 5000, {"success_rate": 0.5})
+    first.close()
+    with open(tmp_path / "metrics.jsonl", "a") as f:
+        f.write('{"kind": "eval", "step": 10000, "succ')          # torn
+    resumed = Metrics(tmp_path, total=100, log=quiet)
+    resumed.write("eval", 10000, {"success_rate": 0.75})
+    resumed.close()
+    with pytest.warns(UserWarning, match="skipped 1 line"):
+        _, curve = eval_curve(tmp_path)
+    assert curve == [(5000, 0.5), (10000, 0.75)]
+
+
 def test_progress_rate_is_steady_over_its_window_and_forgets_the_seed_phase():
     """Batches of 64 steps every 10-20 s: the rate over one 10 s gap jumps
     between 0 and 6.4 steps/s; over the window it is the true 3.2."""
