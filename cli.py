@@ -16,7 +16,7 @@ from navctl.clikit import ConnectOpt, ZenohConfigOpt, command_group
 from navctl.clikit import default_connect as _default_connect
 from navctl.clikit import fail as _fail
 from navctl.clikit import stop_on_signals as _stop_on_signals
-from navctl.clikit import write_json as _write_json
+from navctl.clikit import write_atomic, write_json as _write_json
 from navctl.deploy.commands import deploy_app
 
 app = command_group("navctl: train HTARADrQ UAV navigation policies and fly them.", add_completion=False,
@@ -497,8 +497,7 @@ def _report(doc: dict, as_json: bool, out: Optional[Path]) -> None:
                    + (f"  crashes out of the camera's view {doc['crashes_out_of_view']}"
                       if doc.get("crash_bearings_deg") else ""))
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(doc, indent=2) + "\n")
+        write_atomic(out, json.dumps(doc, indent=2) + "\n")
 
 
 @bench_app.command("learner")

@@ -4,6 +4,7 @@ reports, stopping on signals, and the bus options."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -28,10 +29,19 @@ def fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+def write_atomic(path: Path, text: str) -> None:
+    """`path` holds the old text or the new, never part of one: files that a
+    later command reads (a final test, the experiment's record) survive a
+    kill in the middle of the write."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def write_json(path: Optional[Path], obj: dict) -> None:
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(obj, indent=2) + "\n")
+        write_atomic(path, json.dumps(obj, indent=2) + "\n")
         typer.echo(f"wrote {path}")
 
 

@@ -36,6 +36,8 @@ from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from navctl.clikit import write_atomic
+
 ALGOS = ("sac", "drq", "adrq", "taradrq", "htaradrq")
 BASELINES = ("random", "greedy")
 SCENES = ("A", "B", "C")
@@ -104,9 +106,13 @@ def _latest(folder: Path) -> str:
 
 def _tested(folder: Path, scene: str, layout: int) -> bool:
     """A final test exists and is of the newest checkpoint (a larger budget
-    makes the old tests stale); a baseline's has no checkpoint."""
-    out = test_file(folder, scene, layout)
-    return out.is_file() and Path(json.loads(out.read_text()).get("checkpoint", "")).name == _latest(folder)
+    makes the old tests stale); a baseline's has no checkpoint. A file that
+    is no test's JSON is not a test: `run` flies it again over it."""
+    try:
+        doc = json.loads(test_file(folder, scene, layout).read_text())
+    except (OSError, ValueError):   # absent, unreadable, not JSON
+        return False
+    return isinstance(doc, dict) and Path(doc.get("checkpoint", "")).name == _latest(folder)
 
 
 def progress(root: Path, spec: RunSpec) -> dict:
@@ -284,7 +290,7 @@ def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = 
            "selected": {"from": str(best), "validation_seed": VALIDATION_SEED, "validation_success": validation},
            "command": f"navctl eval --checkpoint {out} --env {spec.env} --episodes {episodes} --seed 0"}
     doc.pop("outcomes", None)
-    (out / "EVAL.json").write_text(json.dumps(doc, indent=2) + "\n")
+    write_atomic(out / "EVAL.json", json.dumps(doc, indent=2) + "\n")
     log(f"{name}: shipped {best.name} as {shipped}: {test.success_rate:.0%} on the {episodes} test episodes")
     return doc
 
@@ -548,9 +554,9 @@ def report(root: Path, out: Path, budget: int) -> dict:
     lines += ["", f"Not finished at this budget ({len(missing)} of {len(runs)}): " + (", ".join(got) or "none"), ""]
     if from_record:
         lines += [f"Taken from the record (results.json), as {root} holds less of them: " + ", ".join(from_record), ""]
-    (out / "report.md").write_text("\n".join(lines))
+    write_atomic(out / "report.md", "\n".join(lines))
     doc = {"budget": budget, "runs": list(state.values()),
            "tests": {n: {f"{s}/{k}": d for (s, k), d in t.items()} for n, t in tests.items()},
            "curves": {n: c for n, c in curves.items() if c is not None}}
-    (out / "results.json").write_text(json.dumps(doc, indent=2) + "\n")
+    write_atomic(out / "results.json", json.dumps(doc, indent=2) + "\n")
     return {"report": str(out / "report.md"), "missing": missing}

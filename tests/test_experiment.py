@@ -198,6 +198,24 @@ def test_a_damaged_record_stops_the_report_and_is_left_as_it_was(tmp_path, damag
         assert "| greedy | - | 12.5 | - |" in (out / "report.md").read_text()
 
 
+def test_a_torn_final_test_is_flown_again_not_trusted_or_fatal(tmp_path):
+    """A test file cut short by a kill (written atomically now, but older
+    ones or another tool's) is no test: plan shows it missing, run flies it
+    over it, report goes on."""
+    root, record = tmp_path / "paper", tmp_path / "r" / "results.json"
+    (root / "greedy-B").mkdir(parents=True)
+    (root / "greedy-B" / "test-B.json").write_text('{"checkpoint": "", "success_ra')
+    plan = {r["name"]: r for r in json.loads(navctl("experiment", "plan", "--root", str(root), "--record",
+                                                    str(record), "--json").stdout)["runs"]}
+    assert not plan["greedy-B"]["complete"]
+    navctl("experiment", "report", "--root", str(root), "--budget", "500", "--out", str(record.parent))
+    navctl("experiment", "run", "--root", str(root), "--only", "greedy-B", "--record", str(record),
+           "--test-episodes", "1")
+    test = json.loads((root / "greedy-B" / "test-B.json").read_text())
+    assert test["episodes"] == 1 and test["policy"] == "greedy"
+    assert not list(root.rglob("*.tmp")), "the atomic write leaves no temporary file"
+
+
 def test_report_draws_attention_and_fills_tables_from_tested_runs(tmp_path):
     """A tested htaradrq run (the shipped A policy, tested for real on 3
     episodes) fills its cells and gets its attention figures."""
