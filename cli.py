@@ -162,21 +162,21 @@ def _parse_sets(sets: list[str]) -> dict:
 def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resume: bool, out: Path):
     """The run's TrainConfig: a preset with --set overrides, or on --resume the
     checkpoint's own config with them (networks cannot change then)."""
-    from dataclasses import replace
+    from dataclasses import asdict
 
     from navctl.common import checkpoint
-    from navctl.common.config import preset as make_preset
+    from navctl.common.config import TrainConfig, preset as make_preset
 
     overrides = _parse_sets(sets)
     if steps is not None:
         overrides["total_steps"] = steps
     try:
         if resume:
-            cfg = checkpoint.config_of(out)
-            net = overrides.pop("net", {})
-            if net and replace(cfg.net, **{k: tuple(v) if k == "strides" else v for k, v in net.items()}) != cfg.net:
+            old = checkpoint.config_of(out).to_dict()
+            net = {**old["net"], **overrides.pop("net", {})}
+            cfg = TrainConfig.from_dict({**old, **overrides, "net": net})   # refuses unknown keys, validates
+            if asdict(cfg.net) != old["net"]:
                 _fail("--resume keeps the run's networks: net.* cannot change")
-            cfg = replace(cfg, **overrides)
         else:
             cfg = make_preset(preset, algo, **overrides)
     except (ValueError, TypeError, checkpoint.CheckpointError) as e:

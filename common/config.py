@@ -10,8 +10,9 @@ numbers. Neither is a code path: `navctl train --algo drq --preset cpu` and
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Any, get_type_hints
 
 
 @dataclass(frozen=True)
@@ -92,6 +93,49 @@ class NetConfig:
     encoder_dtype: str = "float32"       # "bfloat16": the convs run under autocast (README, "Learner speed")
 
 
+# int fields that may be 0; every other int field counts or sizes something
+# and must be >= 1, every float must be finite (rates and gamma also > 0)
+MAY_BE_ZERO = {"seed_steps", "aug_pad", "eps_decay_steps"}
+POSITIVE_FLOATS = {"gamma", "lr_sub", "lr_master", "tau"}
+
+
+def _check_fields(obj) -> None:
+    hints = get_type_hints(type(obj))
+    prefix = "net." if isinstance(obj, NetConfig) else "algo." if isinstance(obj, Switches) else ""
+    for f in fields(obj):
+        kind, value, name = hints[f.name], getattr(obj, f.name), prefix + f.name
+        if kind is bool:
+            ok = isinstance(value, bool)
+        elif kind is int:
+            ok = isinstance(value, int) and not isinstance(value, bool) and value >= (0 if f.name in MAY_BE_ZERO else 1)
+        elif kind is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and \
+                (value > 0 if f.name in POSITIVE_FLOATS else True)
+        elif kind is str:
+            ok = isinstance(value, str)
+        elif f.name == "strides":
+            ok = isinstance(value, tuple) and bool(value) and all(isinstance(v, int) and not isinstance(v, bool)
+                                                                  and v >= 1 for v in value)
+        else:   # a nested config, checked on its own
+            continue
+        if not ok:
+            want = {bool: "true or false", str: "a string"}.get(kind) or (
+                "a list of positive integers" if f.name == "strides" else
+                f"an integer >= {0 if f.name in MAY_BE_ZERO else 1}" if kind is int else
+                "a finite number" + (" > 0" if f.name in POSITIVE_FLOATS else ""))
+            raise ValueError(f"{name} must be {want}, got {value!r}")
+
+
+def _refuse_unknown(top: dict, net: dict, algo: dict) -> None:
+    """ValueError naming every key that is no field (a typo in `--set`, a
+    newer navctl's file), rather than a TypeError from a constructor."""
+    unknown = [prefix + k for prefix, given, cls in (("", top, TrainConfig), ("net.", net, NetConfig),
+                                                     ("algo.", algo, Switches))
+               for k in given if k not in {f.name for f in fields(cls)}]
+    if unknown:
+        raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything Algorithm 1 needs besides the environment (Table I)."""
@@ -132,9 +176,15 @@ class TrainConfig:
     checkpoint_every: int = 5_000
 
     def validate(self) -> None:
+        """ValueError naming the first field that is of the wrong type or out
+        of range (a value from `--set` or a file, where a mistake should stop
+        the run before it starts, not as a torch error inside it)."""
+        _check_fields(self.algo)
+        _check_fields(self.net)
+        _check_fields(self)
         self.algo.validate()
-        if self.averaged_k < 1 or self.n_sub_policies < 1 or self.sub_steps < 1:
-            raise ValueError("averaged_k, n_sub_policies and sub_steps must be >= 1")
+        if self.gamma > 1 or self.tau > 1 or not 0 <= self.eps_end <= self.eps_start <= 1:
+            raise ValueError("gamma and tau must be <= 1, and 0 <= eps_end <= eps_start <= 1")
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2")
         if self.net.encoder_dtype not in ENCODER_DTYPES:
@@ -174,11 +224,7 @@ class TrainConfig:
             raise ValueError("a config is a mapping, with mappings under net and algo")
         top = {k: v for k, v in d.items() if k not in ("algo_name", "log_every")}
         net, algo = dict(top.pop("net", {})), top.pop("algo", {})
-        unknown = [prefix + k for prefix, given, cls in (("", top, TrainConfig), ("net.", net, NetConfig),
-                                                         ("algo.", algo, Switches))
-                   for k in given if k not in {f.name for f in fields(cls)}]
-        if unknown:
-            raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+        _refuse_unknown(top, net, algo)
         if "strides" in net:
             net["strides"] = tuple(net["strides"])
         cfg = TrainConfig(algo=Switches(**algo), net=NetConfig(**net), **top)
@@ -206,6 +252,7 @@ def preset(name: str, algo: str | Switches = "htaradrq", **overrides: Any) -> Tr
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     data = {**PRESETS[name], **overrides}
     net_fields = {**PRESETS[name].get("net", {}), **overrides.get("net", {})}
+    _refuse_unknown({k: v for k, v in data.items() if k != "net"}, net_fields, {})
     net = NetConfig(**{k: tuple(v) if k == "strides" else v for k, v in net_fields.items()})
     data.pop("net", None)
     sw = switches_from(algo) if isinstance(algo, str) else algo

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 
 import numpy as np
 import pytest
@@ -52,6 +53,25 @@ def test_every_named_algorithm_and_table_iii_row_is_expressible():
         preset("cpu", "drq", height=8, width=8)
     with pytest.raises(ValueError, match="unknown preset"):
         preset("gpu")
+
+
+@pytest.mark.parametrize("overrides, says", [
+    ({"batch_size": "abc"}, "batch_size must be an integer >= 1, got 'abc'"),
+    ({"total_steps": -5}, "total_steps must be an integer >= 1, got -5"),
+    ({"net": {"filters": 0}}, "net.filters must be an integer >= 1, got 0"),
+    ({"net": {"strides": (2, 0)}}, "net.strides must be a list of positive integers"),
+    ({"gamma": float("nan")}, "gamma must be a finite number > 0"),
+    ({"gamma": 1.5}, "gamma and tau must be <= 1"),
+    ({"eps_end": 0.5, "eps_start": 0.1}, "eps_end <= eps_start"),
+    ({"auto_alpha": 1}, "auto_alpha must be true or false, got 1"),
+    ({"foo": 1, "net": {"bar": 2}}, "unknown config keys: foo, net.bar"),
+])
+def test_a_config_value_of_the_wrong_type_or_range_is_refused_by_name(overrides, says):
+    """What `--set` and config files can carry: refused before a run starts,
+    naming the field, instead of failing later inside torch."""
+    with pytest.raises(ValueError, match=re.escape(says)):
+        preset("cpu", "drq", **overrides)
+    assert preset("cpu", "drq", seed_steps=0, aug_pad=0).seed_steps == 0   # the fields that may be 0
 
 
 def test_gap_gives_one_feature_per_channel():

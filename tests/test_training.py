@@ -145,7 +145,7 @@ SHIPPED_A = Path(__file__).resolve().parent.parent / "models" / "htaradrq-A-cpu"
     (lambda c: c["algo"].update(bogus=True), "unknown config keys: algo.bogus"),
     (lambda c: c.update(bogus=1), "unknown config keys: bogus"),
     (lambda c: c.update(net=[1]), "mappings under net and algo"),
-    (lambda c: c.update(batch_size="many"), "not supported"),   # a value of the wrong type
+    (lambda c: c.update(batch_size="many"), "batch_size must be an integer >= 1, got .many."),
     (lambda c: c.update(height=2), "too small for conv strides"),
     (lambda c: c.pop("net"), None),   # a missing part is its default: loads (and the net then does not fit)
 ])
@@ -249,7 +249,10 @@ def test_sigint_checkpoints_and_resume_continues(tmp_path):
     assert f"at step {steps}" in proc.stdout and "replay of 0 transitions" not in proc.stdout
     assert "train sac on open" in proc.stdout, "a resumed run flies its own scene, not the default"
     assert checkpoint.read_state(run)["state"]["counters"]["env_steps"] >= steps + 50
-    for flag, value, says in (("--env", "A", "trains on open"), ("--seed", "3", "has seed 0")):
+    for flag, value, says in (("--env", "A", "trains on open"), ("--seed", "3", "has seed 0"),
+                              ("--set", "net.filters=99", "net.* cannot change"),
+                              ("--set", "bogus=1", "unknown config keys: bogus"),
+                              ("--set", "batch_size=x", "batch_size must be an integer")):
         refused = subprocess.run([NAVCTL, "train", "--serial", "--resume", "--out", str(run), flag, value],
                                  capture_output=True, text=True, timeout=120)
         assert refused.returncode == 2 and says in refused.stderr, refused.stderr
