@@ -876,5 +876,18 @@ def demo(out: Path = typer.Option(Path("runs/demo"), "--out"),
                  policy="planner", height=144, width=256)
 
 
+def main() -> None:
+    """The `navctl` command. A path that cannot be read or written (a
+    missing folder, no permission, a full disk) ends it with one line naming
+    the path and exit status 2, as other bad input does, not a traceback."""
+    import sys
+
+    try:
+        app()
+    except OSError as e:
+        typer.secho(f"error: {e}", fg="red", err=True)
+        sys.exit(2)
+
+
 if __name__ == "__main__":
-    app()
+    main()

@@ -71,6 +71,21 @@ def test_bad_arguments_exit_2_with_a_clear_message(args, message):
     assert "Traceback" not in proc.stderr
 
 
+@pytest.mark.parametrize("args", [
+    ("zenoh-config", "--role", "actor", "--out", "{blocked}/actor.json5"),
+    ("train", "--set", "total_steps=10", "--out", "{blocked}/run"),
+    ("export", "-c", "models/htaradrq-A-cpu", "--onnx", "{blocked}/policy.onnx"),
+])
+def test_a_path_that_cannot_be_written_exits_2_naming_it(tmp_path, args):
+    """Under a regular file no folder can be made: one line names the path."""
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    root = Path(__file__).resolve().parent.parent
+    proc = navctl(*(str(root / a) if a.startswith("models/") else a.format(blocked=blocked) for a in args),
+                  check=False)
+    assert proc.returncode == 2 and str(blocked) in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+
 def test_bench_learner_writes_update_rates(tmp_path):
     out = tmp_path / "learner.json"
     proc = navctl("bench", "learner", "--preset", "cpu", "--algo", "htaradrq", "--seconds", "1", "--json", str(out))
