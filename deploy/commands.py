@@ -292,6 +292,8 @@ def replay(flight: Path = typer.Argument(..., help="an MCAP file from `navctl de
         report = run(flight, core)
     except (CheckpointError, ValueError, OSError) as e:
         fail(str(e))
+    if report.cut:
+        typer.echo(f"warning: {flight} was not closed by its recorder: {report.cut}")
     typer.echo(f"{report.decisions} recorded decisions, {report.compared} replayed "
                f"({report.missing_observations} without their observation): {report.differing} differ, "
                f"max yaw-rate difference {report.max_yaw_rate_diff_deg:.2e} deg/s")

@@ -9,12 +9,18 @@ observation (pose, range) and shares the depth frame's MCAP `sequence`
 `/telemetry` and `/bridge` are the decoded messages; `/<vehicle>/rejected`
 records what failed to decode and why. Floats survive JSON exactly, so a
 replay sees the very numbers the pilot saw.
+
+A recorder that dies without closing its file (a kill, a power cut: the
+flights worth reading most) loses only the chunk it was filling, at most
+`CHUNK_BYTES` of messages; the reader takes every complete message of such
+a file, which has no summary, and says where it was cut.
 """
 
 from __future__ import annotations
 
 import base64
 import json
+import struct
 import threading
 import time
 from dataclasses import dataclass, field, fields
@@ -32,6 +38,7 @@ RAW_IMAGE_SCHEMA = {
                    "frame_id": {"type": "string"}, "width": {"type": "integer"}, "height": {"type": "integer"},
                    "encoding": {"type": "string"}, "step": {"type": "integer"},
                    "data": {"type": "string", "contentEncoding": "base64"}}}
+CHUNK_BYTES = 64 * 1024   # about five 36x64 observations (MCAP's default, 1 MiB, is most of a minute)
 _JSON_TYPES = {"int": "integer", "float": "number", "str": "string", "bool": "boolean", "dict": "object",
                "np.ndarray": "array"}
 
@@ -62,7 +69,7 @@ class Recorder:
         self.keys = P.VehicleKeys(vehicle)
         out.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(out, "wb")
-        self.writer = Writer(self._file)
+        self.writer = Writer(self._file, chunk_size=CHUNK_BYTES)
         self.writer.start(profile="", library="navctl")
         self.lock = threading.Lock()
         self.counts: dict[str, int] = {}
@@ -83,6 +90,7 @@ class Recorder:
 
     def _write(self, kind: str, doc: dict, log_ns: int, pub_ns: int, sequence: int = 0) -> None:
         self.writer.add_message(self.channels[kind], log_ns, json.dumps(doc).encode(), pub_ns, sequence)
+        self._file.flush()   # a finished chunk reaches the OS now, not when Python's buffer fills
         self.counts[kind] = self.counts.get(kind, 0) + 1
 
     def _on(self, kind: str, sample) -> None:
@@ -119,16 +127,33 @@ class Recorder:
 # reading back
 
 
-def read_flight(path: Path) -> dict[str, list]:
+def read_flight(path: Path) -> tuple[dict[str, list], str]:
     """Messages of a recorded flight by kind, as navctl messages (observations
-    rejoined with their depth frames); rejected ones as dicts."""
-    from mcap.reader import make_reader
+    rejoined with their depth frames; rejected ones as dicts), and "" or how
+    the file ends early (a recorder that died: every complete message before
+    the cut is read). ValueError naming the file for one that is no flight
+    record at all or whose messages are not navctl's."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader
 
-    docs: dict[str, list[tuple[int, dict]]] = {}
+    docs: dict[str, list[tuple[int, bytes]]] = {}
+    cut = ""
     with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages():
-            kind = channel.topic.rsplit("/", 1)[-1]
-            docs.setdefault(kind, []).append((message.sequence, json.loads(message.data)))
+        try:   # in file order (log_time_order would read the whole file before the first message)
+            for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
+                docs.setdefault(channel.topic.rsplit("/", 1)[-1], []).append((message.sequence, message.data))
+        except (McapError, struct.error, ValueError) as e:   # ValueError: a damaged compressed chunk
+            cut = f"cut short after {sum(map(len, docs.values()))} messages ({type(e).__name__}: {e})"
+    if cut and not docs:
+        raise ValueError(f"{path} is not an MCAP flight record: {cut}")
+    try:
+        return _decode_flight(docs), cut
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path} holds messages that are not navctl's ({type(e).__name__}: {e})") from None
+
+
+def _decode_flight(raw: dict[str, list[tuple[int, bytes]]]) -> dict[str, list]:
+    docs = {kind: [(seq, json.loads(data)) for seq, data in items] for kind, items in raw.items()}
     depth = {seq: doc for seq, doc in docs.get("depth", [])}
     out: dict[str, list] = {"rejected": [d for _, d in docs.get("rejected", [])]}
     for kind in Recorder.TOPICS:
@@ -156,6 +181,7 @@ class ReplayReport:
     differing: int = 0          # decisions whose yaw rate or sub-policy differ
     max_yaw_rate_diff_deg: float = 0.0
     examples: list[dict] = field(default_factory=list)   # the first 20 that differ
+    cut: str = ""               # how the file ends early ("": it was closed)
 
     @property
     def identical(self) -> bool:
@@ -165,9 +191,9 @@ class ReplayReport:
 def replay(path: Path, core, tolerance_deg: float = 1e-3) -> ReplayReport:
     """Re-run `core` (a fresh PilotCore) on the observations each recorded
     decision used, with the recorded goal and window restarts, and compare."""
-    flight = read_flight(path)
+    flight, cut = read_flight(path)
     obs = {o.seq: o for o in flight["observation"]}
-    report = ReplayReport()
+    report = ReplayReport(cut=cut)
     last = 0
     for c in flight["command"]:
         if c.hold or c.decision == last:

@@ -569,6 +569,43 @@ def test_killing_the_pilot_holds_within_the_deadman_then_requests_loiter(fresh_c
     assert bridge.returncode == 0
 
 
+def test_a_recorder_killed_mid_flight_leaves_every_complete_message_readable(tmp_path):
+    """SIGKILL: no MCAP summary is written. The reader takes what the file
+    holds up to the cut (all but the chunk being filled) and says so; a file
+    that is no MCAP at all is refused by name."""
+    from navctl.deploy.recorder import read_flight
+
+    endpoint = free_tcp_endpoint()
+    session = open_session("peer", listen=[endpoint])
+    flight = tmp_path / "flight.mcap"
+    recorder = _deploy("record", "--vehicle", VEHICLE, "--out", str(flight), "--connect", endpoint)
+    stop = threading.Event()
+    sensor = threading.Thread(target=_sense, args=(session, stop), daemon=True)
+    try:
+        for line in recorder.stdout:   # it has subscribed
+            if line.startswith("recording"):
+                break
+        sensor.start()
+        time.sleep(5.0)   # 50 observations of about 13 KB each in JSON: several CHUNK_BYTES chunks
+        recorder.kill()
+        recorder.wait(20)
+    finally:
+        stop.set()
+        if sensor.is_alive():
+            sensor.join()
+        _stop(recorder)
+        session.close()
+    got, cut = read_flight(flight)
+    assert cut.startswith("cut short after"), "a killed recorder writes no summary"
+    seqs = [o.seq for o in got["observation"]]
+    print(f"observations {seqs[:1]}-{seqs[-1:]} read back after the SIGKILL; {cut}")
+    assert len(seqs) >= 5 and seqs == list(range(seqs[0], seqs[0] + len(seqs))), "complete messages, in order"
+    assert got["observation"][0].depth.shape == (36, 64)
+    (tmp_path / "junk.mcap").write_bytes(b"not a flight" * 100)
+    with pytest.raises(ValueError, match="junk.mcap is not an MCAP flight record"):
+        read_flight(tmp_path / "junk.mcap")
+
+
 def test_sim_vehicle_obeys_an_onnx_pilot_straight_from_the_bus(tmp_path):
     """No bridge: the simulated vehicle takes the pilot's commands from the bus;
     the pilot runs the exported ONNX policy and takes its goal from the bus."""
