@@ -143,9 +143,9 @@ def read_flight(path: Path) -> tuple[dict[str, list], str]:
             for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
                 docs.setdefault(channel.topic.rsplit("/", 1)[-1], []).append((message.sequence, message.data))
         except (McapError, struct.error, ValueError) as e:   # ValueError: a damaged compressed chunk
+            if not docs:
+                raise ValueError(f"{path} is not an MCAP flight record ({type(e).__name__}: {e})") from None
             cut = f"cut short after {sum(map(len, docs.values()))} messages ({type(e).__name__}: {e})"
-    if cut and not docs:
-        raise ValueError(f"{path} is not an MCAP flight record: {cut}")
     try:
         return _decode_flight(docs), cut
     except (KeyError, TypeError, ValueError) as e:
