@@ -292,6 +292,8 @@ def replay(flight: Path = typer.Argument(..., help="an MCAP file from `navctl de
         report = run(flight, core)
     except (CheckpointError, ValueError, OSError) as e:
         fail(str(e))
+    if report.decisions == 0:   # "all of none replay" would pass for any file
+        fail(f"{flight} holds no pilot commands to replay")
     if report.cut:
         typer.echo(f"warning: {flight} was not closed by its recorder: {report.cut}")
     typer.echo(f"{report.decisions} recorded decisions, {report.compared} replayed "

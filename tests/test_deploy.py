@@ -601,6 +601,9 @@ def test_a_recorder_killed_mid_flight_leaves_every_complete_message_readable(tmp
     print(f"observations {seqs[:1]}-{seqs[-1:]} read back after the SIGKILL; {cut}")
     assert len(seqs) >= 5 and seqs == list(range(seqs[0], seqs[0] + len(seqs))), "complete messages, in order"
     assert got["observation"][0].depth.shape == (36, 64)
+    sensors_only = subprocess.run([NAVCTL, "deploy", "replay", str(flight), "-c", str(MODEL)], capture_output=True,
+                                  text=True, timeout=120)   # "all of no decisions replay" is no pass
+    assert sensors_only.returncode == 2 and "holds no pilot commands" in sensors_only.stderr
     (tmp_path / "junk.mcap").write_bytes(b"not a flight" * 100)
     with pytest.raises(ValueError, match="junk.mcap is not an MCAP flight record"):
         read_flight(tmp_path / "junk.mcap")
