@@ -368,8 +368,11 @@ def actors_cmd(n: int = typer.Option(2, "--n", min=1, help="training actor proce
     import re
     import socket
 
+    import zenoh
+
     from navctl.actors.supervisor import Supervisor, actor_specs
     from navctl.common import protocol as P
+    from navctl.common.bus import session_config
 
     envs = _envs(env)
     connect = _default_connect(connect, zenoh_config)
@@ -377,8 +380,11 @@ def actors_cmd(n: int = typer.Option(2, "--n", min=1, help="training actor proce
     try:
         P.check_name("run", run)
         P.check_name("actor", f"{prefix}-{n}")
+        session_config("peer", connect=connect, config_file=zenoh_config)   # here, not in N restarting children
     except P.ProtocolError as e:
         _fail(str(e))
+    except zenoh.ZError as e:
+        _fail(f"bad bus options: {e}")
     stop = _stop_on_signals()
     specs = actor_specs(run, envs, n, seed, connect, str(zenoh_config) if zenoh_config else None,
                         evaluators, prefix)
@@ -502,7 +508,7 @@ def _report(doc: dict, as_json: bool, out: Optional[Path]) -> None:
 
 @bench_app.command("learner")
 def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
-                  algo: str = typer.Option("htaradrq"), seconds: float = typer.Option(10.0),
+                  algo: str = typer.Option("htaradrq"), seconds: float = typer.Option(10.0, min=0.1),
                   device: str = typer.Option("cpu", help="cpu or cuda"), sets: list[str] = SetOpt,
                   json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
     """Sub-policy and master updates per second for a preset (with --set
@@ -542,7 +548,7 @@ def bench_transport(actors: str = typer.Option("1,2,4", help="receiver counts fo
 
 @bench_app.command("system")
 def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Option("1,2,4"),
-                 seconds: float = typer.Option(60.0, help="per actor count"),
+                 seconds: float = typer.Option(60.0, min=0.1, help="per actor count"),
                  json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
     """Learner + N actors training (cpu preset): aggregate env steps/s,
     updates/s, policy lag; and an actor's speed against the bare env."""

@@ -64,6 +64,7 @@ def test_bench_env_writes_figures(tmp_path):
     (("env", "rollout", "--env", "Q", "--episodes", "1"), "unknown scene 'Q'"),
     (("env", "rollout", "--env", "A", "--policy", "oracle", "--height", "36", "--width", "64"),
      "unknown baseline policy"),
+    (("actors", "--n", "1", "--run", "r", "--connect", "garbage"), "Endpoints must be of the form"),
 ])
 def test_bad_arguments_exit_2_with_a_clear_message(args, message):
     proc = navctl(*args, check=False)
