@@ -1,6 +1,7 @@
 """How HTARADrQ's master shares the flying among its sub-policies: on the 100
 test episodes (seeds 0-99) of a shipped policy (`models/`), the share of steps each sub-policy
-flew, overall and in the last 5 steps of crash episodes; and, given run
+flew, overall and in the last 5 steps of crash episodes, and its success
+with each sub-policy alone (the master overruled); and, given run
 folders, how many env steps each sub-policy's replay was given in training
 (each sub-policy learns only from the transitions it flew).
 
@@ -15,7 +16,9 @@ import numpy as np
 
 from navctl.common import checkpoint
 from navctl.common.agent import AgentPolicy
+from navctl.common.baselines import run_episodes
 from navctl.common.env import UAVNavEnv
+from navctl.experiment import VALIDATION_SEED   # the episodes `experiment ship` selects on
 
 EPISODES, LAST = 100, 5
 
@@ -45,6 +48,27 @@ def test_usage(model: str) -> dict:
             "step_share": share(steps), f"share_in_last_{LAST}_steps_of_crashes": share(before_crash)}
 
 
+def forced(model: str) -> dict:
+    """Success with the master replaced by "always sub-policy k" (how good
+    each sub-policy is alone) beside the master's, on the 100 validation
+    episodes `experiment ship` selects on (seed 5,000,000) and on the test's
+    (seed 0): a sub-policy picked on the first is fairly scored on the second."""
+    agent = checkpoint.load_agent(model, seed=0)
+    scene = json.loads((Path(model) / "EVAL.json").read_text())["env"]
+    env = UAVNavEnv(scene, height=agent.cfg.height, width=agent.cfg.width)
+    out = {"model": model, "env": scene}
+    for name, seed in (("validation", VALIDATION_SEED), ("test", 0)):
+        master = run_episodes(env, AgentPolicy(agent), EPISODES, seed=seed).success_rate
+        alone = []
+        for k in range(agent.cfg.n_sub_policies):
+            agent.choose = lambda k=k: k
+            alone.append(run_episodes(env, AgentPolicy(agent), EPISODES, seed=seed).success_rate)
+        del agent.choose   # the master again
+        out[name] = {"seed": seed, "master": master, "sub_policy_alone": alone}
+    env.close()
+    return out
+
+
 def replay_split(run: str) -> dict:
     """Env steps each sub-policy flew over the whole run: its ring's `added`
     count in the newest checkpoint's replay."""
@@ -57,10 +81,15 @@ if __name__ == "__main__":
     out, args = sys.argv[1], sys.argv[2:]
     runs = args[args.index("--runs") + 1:] if "--runs" in args else []
     models = args[: args.index("--runs")] if "--runs" in args else args
-    doc = {"test": [test_usage(m) for m in models], "training": [replay_split(r) for r in runs]}
+    doc = {"test": [test_usage(m) for m in models], "alone": [forced(m) for m in models],
+           "training": [replay_split(r) for r in runs]}
     for row in doc["test"]:
         print(f"{row['model']} on {row['env']}: success {row['success_rate']:.0%}, steps by sub-policy "
               f"{row['step_share']}, last {LAST} steps of crashes {row[f'share_in_last_{LAST}_steps_of_crashes']}")
+    for row in doc["alone"]:
+        for name in ("validation", "test"):
+            print(f"{row['model']} on {row['env']}, {name} episodes: master {row[name]['master']:.0%}, "
+                  f"one sub-policy alone {row[name]['sub_policy_alone']}")
     for row in doc["training"]:
         print(f"{row['run']}: env steps per sub-policy in training {row['sub_added']} ({row['share']})")
     Path(out).write_text(json.dumps(doc, indent=1) + "\n")
