@@ -99,31 +99,37 @@ MAY_BE_ZERO = {"seed_steps", "aug_pad", "eps_decay_steps"}
 POSITIVE_FLOATS = {"gamma", "lr_sub", "lr_master", "tau"}
 
 
-def _check_fields(obj) -> None:
+def _integer(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _wrong(name: str, kind: Any, value: Any) -> str | None:
+    """What one field's value should be, if it is not; None if it is fine
+    (or is a nested config, checked on its own)."""
+    if kind is bool:
+        return None if isinstance(value, bool) else "true or false"
+    if kind is str:
+        return None if isinstance(value, str) else "a string"
+    if kind is int:
+        low = 0 if name in MAY_BE_ZERO else 1
+        return None if _integer(value) and value >= low else f"an integer >= {low}"
+    if kind is float:
+        positive = name in POSITIVE_FLOATS
+        ok = (_integer(value) or isinstance(value, float)) and math.isfinite(value) and (value > 0 or not positive)
+        return None if ok else "a finite number" + (" > 0" if positive else "")
+    if name == "strides":
+        ok = isinstance(value, tuple) and bool(value) and all(_integer(v) and v >= 1 for v in value)
+        return None if ok else "a list of positive integers"
+    return None
+
+
+def _check_fields(obj: Any, prefix: str = "") -> None:
     hints = get_type_hints(type(obj))
-    prefix = "net." if isinstance(obj, NetConfig) else "algo." if isinstance(obj, Switches) else ""
     for f in fields(obj):
-        kind, value, name = hints[f.name], getattr(obj, f.name), prefix + f.name
-        if kind is bool:
-            ok = isinstance(value, bool)
-        elif kind is int:
-            ok = isinstance(value, int) and not isinstance(value, bool) and value >= (0 if f.name in MAY_BE_ZERO else 1)
-        elif kind is float:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and \
-                (value > 0 if f.name in POSITIVE_FLOATS else True)
-        elif kind is str:
-            ok = isinstance(value, str)
-        elif f.name == "strides":
-            ok = isinstance(value, tuple) and bool(value) and all(isinstance(v, int) and not isinstance(v, bool)
-                                                                  and v >= 1 for v in value)
-        else:   # a nested config, checked on its own
-            continue
-        if not ok:
-            want = {bool: "true or false", str: "a string"}.get(kind) or (
-                "a list of positive integers" if f.name == "strides" else
-                f"an integer >= {0 if f.name in MAY_BE_ZERO else 1}" if kind is int else
-                "a finite number" + (" > 0" if f.name in POSITIVE_FLOATS else ""))
-            raise ValueError(f"{name} must be {want}, got {value!r}")
+        value = getattr(obj, f.name)
+        want = _wrong(f.name, hints[f.name], value)
+        if want:
+            raise ValueError(f"{prefix}{f.name} must be {want}, got {value!r}")
 
 
 def _refuse_unknown(top: dict, net: dict, algo: dict) -> None:
@@ -179,8 +185,8 @@ class TrainConfig:
         """ValueError naming the first field that is of the wrong type or out
         of range (a value from `--set` or a file, where a mistake should stop
         the run before it starts, not as a torch error inside it)."""
-        _check_fields(self.algo)
-        _check_fields(self.net)
+        _check_fields(self.algo, "algo.")
+        _check_fields(self.net, "net.")
         _check_fields(self)
         self.algo.validate()
         if self.gamma > 1 or self.tau > 1 or not 0 <= self.eps_end <= self.eps_start <= 1:
