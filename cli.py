@@ -15,6 +15,7 @@ import typer
 from navctl.clikit import ConnectOpt, ZenohConfigOpt, command_group
 from navctl.clikit import default_connect as _default_connect
 from navctl.clikit import fail as _fail
+from navctl.clikit import say_error
 from navctl.clikit import stop_on_signals as _stop_on_signals
 from navctl.clikit import write_atomic, write_json as _write_json
 from navctl.deploy.commands import deploy_app
@@ -891,7 +892,7 @@ def main() -> None:
     try:
         app()
     except OSError as e:
-        typer.secho(f"error: {e}", fg="red", err=True)
+        say_error(str(e))
         sys.exit(2)
 
 

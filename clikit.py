@@ -24,8 +24,12 @@ ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint(s) to connect to
 ZenohConfigOpt = typer.Option(None, "--zenoh-config", help="a Zenoh config file (auth, TLS, access control)")
 
 
-def fail(message: str) -> None:
+def say_error(message: str) -> None:
     typer.secho(f"error: {message}", fg="red", err=True)
+
+
+def fail(message: str) -> None:
+    say_error(message)
     raise typer.Exit(2)
 
 
