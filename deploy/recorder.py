@@ -38,7 +38,7 @@ RAW_IMAGE_SCHEMA = {
                    "frame_id": {"type": "string"}, "width": {"type": "integer"}, "height": {"type": "integer"},
                    "encoding": {"type": "string"}, "step": {"type": "integer"},
                    "data": {"type": "string", "contentEncoding": "base64"}}}
-CHUNK_BYTES = 64 * 1024   # about five 36x64 observations (MCAP's default, 1 MiB, is most of a minute)
+CHUNK_BYTES = 64 * 1024   # about five 36x64 observations (MCAP's default, 1 MiB: some 80, 8 s at 10 Hz)
 _JSON_TYPES = {"int": "integer", "float": "number", "str": "string", "bool": "boolean", "dict": "object",
                "np.ndarray": "array"}
 

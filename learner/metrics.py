@@ -9,7 +9,7 @@ import time
 import warnings
 from collections import deque
 from pathlib import Path
-from typing import Any, Callable
+from typing import IO, Any, Callable
 
 from navctl.common.baselines import EvalResult
 
@@ -33,7 +33,7 @@ class RecentRate:
         return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
 
 
-def _append_lines(path: Path):
+def _append_lines(path: Path) -> IO[str]:
     """`path` opened to append lines. A run killed mid-write (SIGKILL, the
     OOM killer) leaves a last line without its newline; it is closed first,
     so the resumed run's first record starts a line of its own instead of
