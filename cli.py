@@ -720,6 +720,9 @@ BudgetOpt = typer.Option(100_000, "--budget", min=1, help="env steps every run g
 RecordOpt = typer.Option(Path("docs/results/paper/results.json"), "--record",
                          help="the report's record (in git) of runs whose folders another machine held")
 
+CarryOpt = typer.Option(Path("docs/results/paper/carried"), "--carry",
+                        help="packs (in git) of unfinished runs, to resume on another machine")
+
 
 def _record(path: Path):
     from navctl.experiment import recorded
@@ -750,23 +753,29 @@ def _selected(only: Optional[str], group: Optional[str]):
 
 @experiment_app.command("plan")
 def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt, record: Path = RecordOpt,
-                    as_json: bool = typer.Option(False, "--json")) -> None:
+                    carry: Path = CarryOpt, as_json: bool = typer.Option(False, "--json")) -> None:
     """Every run of the protocol, with how far it has got (here, or on the
-    record where this machine holds less of it)."""
+    record where this machine holds less of it) and what its pack carries."""
+    from navctl.carry import CarryError, manifest
     from navctl.experiment import finished, standing
 
     recorded = _record(record)
     rows = []
     for spec in _selected(None, None):
         row, rec = standing(root, spec, recorded)
-        rows.append({**row, "source": str(root if rec is None else record)})
+        try:
+            doc = manifest(carry, spec.name)
+        except CarryError as e:
+            _fail(str(e))
+        rows.append({**row, "source": str(root if rec is None else record), "carried": doc and doc["steps"]})
     if as_json:
         typer.echo(json.dumps({"root": str(root), "budget": budget, "runs": rows}, indent=2))
         return
     typer.echo(f"{'run':<40}{'group':<10}{'trains on':<10}{'steps':>9}  tests")
     for r in rows:
         tests = ", ".join(r["tests_done"]) or "-"
-        where = "" if r["source"] == str(root) else "  (on record)"
+        where = ("" if r["source"] == str(root) else "  (on record)") + \
+            (f"  (packed: {r['carried']} steps)" if r["carried"] else "")
         typer.echo(f"{r['name']:<40}{r['group']:<10}{r['env']:<10}{r['steps']:>9}  {tests}{where}")
     done = sum(finished(r, budget) for r in rows)
     typer.echo(f"{done}/{len(rows)} runs complete at a budget of {budget:,} env steps ({root}, {record})")
@@ -783,11 +792,12 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                    episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene"),
                    hours: Optional[float] = typer.Option(None, min=0.0001, help="wall-clock limit: then every run "
                                                          "checkpoints and stops, as on Ctrl-C"),
-                   record: Path = RecordOpt) -> None:
+                   record: Path = RecordOpt, carry: Path = CarryOpt) -> None:
     """Train (or resume) each selected run to the budget and write its final
     tests; Ctrl-C (or --hours running out) stops every run with a checkpoint,
     run again to continue. A run finished on the record is not trained
-    again unless --only names it."""
+    again unless --only names it; a run this machine has no checkpoint of
+    resumes from its pack in --carry, if there is one."""
     from navctl.experiment import Launcher, finished, run_all, standing, stop_after
 
     recorded = _record(record)
@@ -802,8 +812,25 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
     launch = Launcher(actors=actors, episodes=episodes, stop=_stop_on_signals())
     if hours is not None:
         stop_after(launch.stop, hours, typer.echo)
-    if not run_all(root, specs, budget, launch, jobs, typer.echo):
+    if not run_all(root, specs, budget, launch, jobs, typer.echo, carry):
         raise typer.Exit(1)
+
+
+@experiment_app.command("pack")
+def experiment_pack(root: Path = ExpRootOpt, budget: int = BudgetOpt,
+                    only: Optional[str] = typer.Option(None, help="comma list of run names"),
+                    record: Path = RecordOpt, carry: Path = CarryOpt) -> None:
+    """Pack every unfinished run into --carry, to commit and resume on
+    another machine (`experiment run` unpacks it there); removes the packs
+    of runs that have finished. Run it once the runs have stopped."""
+    from navctl.carry import CarryError
+    from navctl.experiment import pack_unfinished
+
+    try:
+        made = pack_unfinished(root, _selected(only, None), budget, carry, _record(record), typer.echo)
+    except CarryError as e:
+        _fail(str(e))
+    typer.echo(f"{len(made)} run(s) packed into {carry}")
 
 
 @experiment_app.command("ship")
