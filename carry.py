@@ -145,7 +145,8 @@ def unpack(carry: Path, name: str, folder: Path) -> int:
     try:
         with tarfile.open(archive, "r:xz") as tar:
             _check_members(tar, doc["checkpoint"], str(archive))
-            tar.extractall(tmp, filter="data")
+            # the 'data' filter (Python 3.10.12+, 3.11.4+) as well where there is one
+            tar.extractall(tmp, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
         if _newest(tmp) != (doc["checkpoint"], doc["steps"]):
             raise CarryError(f"{archive} holds another checkpoint than its manifest names")
     except (OSError, tarfile.TarError, lzma.LZMAError, EOFError) as e:

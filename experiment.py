@@ -233,7 +233,8 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
         rc = launch("train", *resume, "--steps", str(budget), "--actors", str(launch.actors), *threads,
                     "--out", str(folder), log_file=log_file)
         if rc != 0 or progress(root, spec)["steps"] < budget:
-            log(f"{spec.name}: stopped at {progress(root, spec)['steps']} steps (exit {rc}); run again to continue")
+            log(f"{spec.name}: stopped at {progress(root, spec)['steps']} steps (exit {rc}); run again to continue "
+                "(here, or on another machine after `navctl experiment pack`)")
             return False
     for scene, layout in spec.tests:
         out = test_file(folder, scene, layout)
