@@ -792,13 +792,16 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                    episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene"),
                    hours: Optional[float] = typer.Option(None, min=0.0001, help="wall-clock limit: then every run "
                                                          "checkpoints and stops, as on Ctrl-C"),
-                   record: Path = RecordOpt, carry: Path = CarryOpt) -> None:
+                   record: Path = RecordOpt, carry: Path = CarryOpt,
+                   pack: bool = typer.Option(False, "--pack", help="when the runs stop or finish, pack the "
+                                             "unfinished ones into --carry (as `experiment pack`)")) -> None:
     """Train (or resume) each selected run to the budget and write its final
     tests; Ctrl-C (or --hours running out) stops every run with a checkpoint,
     run again to continue. A run finished on the record is not trained
     again unless --only names it; a run this machine has no checkpoint of
     resumes from its pack in --carry, if there is one."""
-    from navctl.experiment import Launcher, finished, run_all, standing, stop_after
+    from navctl.carry import CarryError
+    from navctl.experiment import Launcher, finished, pack_unfinished, run_all, standing, stop_after
 
     recorded = _record(record)
     named = {n.strip() for n in only.split(",")} if only else set()
@@ -812,7 +815,13 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
     launch = Launcher(actors=actors, episodes=episodes, stop=_stop_on_signals())
     if hours is not None:
         stop_after(launch.stop, hours, typer.echo)
-    if not run_all(root, specs, budget, launch, jobs, typer.echo, carry):
+    done = run_all(root, specs, budget, launch, jobs, typer.echo, carry)
+    if pack:
+        try:
+            pack_unfinished(root, specs, budget, carry, recorded, typer.echo)
+        except CarryError as e:
+            _fail(str(e))
+    if not done:
         raise typer.Exit(1)
 
 

@@ -251,11 +251,13 @@ def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(
 
     from test_cli import NAVCTL
 
-    root = tmp_path / "paper"
-    limit = ["--hours", "0.025"] if how == "hours" else []  # 90 s: well after the trainer has started
+    root, carry = tmp_path / "paper", tmp_path / "carry"
+    apart = ["--record", str(tmp_path / "r.json"), "--carry", str(carry)]   # not the repository's record
+    # 90 s: well after the trainer has started; then the stopped run is packed
+    limit = ["--hours", "0.025", "--pack"] if how == "hours" else []
     proc = subprocess.Popen([NAVCTL, "experiment", "run", "--root", str(root), "--only", "sac-A-s0", "--actors", "1",
-                             "--budget", "1000000", *limit], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, start_new_session=True)
+                             "--budget", "1000000", *apart, *limit], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         metrics = root / "sac-A-s0" / "metrics.jsonl"
@@ -271,8 +273,9 @@ def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(
     assert proc.returncode == 1, out
     assert "checkpoint at step" in out and "run again to continue" in out
     assert ("time limit of 0.025 h reached" in out) == (how == "hours"), out
-    plan = json.loads(navctl("experiment", "plan", "--root", str(root), "--json").stdout)
-    assert next(r for r in plan["runs"] if r["name"] == "sac-A-s0")["steps"] > 0
+    plan = json.loads(navctl("experiment", "plan", "--root", str(root), "--json", *apart).stdout)
+    row = next(r for r in plan["runs"] if r["name"] == "sac-A-s0")
+    assert row["steps"] > 0 and row["carried"] == (row["steps"] if how == "hours" else None)
 
 
 def test_an_unfinished_run_travels_as_a_pack_and_resumes_on_a_new_machine(tmp_path):
