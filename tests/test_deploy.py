@@ -526,6 +526,8 @@ def test_killing_the_pilot_holds_within_the_deadman_then_requests_loiter(fresh_c
     from navctl.deploy.ground import Ground
 
     ground = Ground(session, VEHICLE)
+    commands: list[float] = []    # when each pilot command went by on the bus
+    session.declare_subscriber(P.VehicleKeys(VEHICLE).command, lambda _: commands.append(time.time()))
     try:
         assert ap.messages("HEARTBEAT", 60), "the bridge never started"
         for _ in range(3):
@@ -551,10 +553,13 @@ def test_killing_the_pilot_holds_within_the_deadman_then_requests_loiter(fresh_c
                 if hold_at is None and m.vx == 0.0 and m.yaw_rate == 0.0:
                     hold_at = time.time()
         assert hold_at is not None
-        # the deadman (0.5 s) counts from the last command (<= 0.1 s before the
-        # kill); the exact bound is test_deadman_...; here a margin for a busy machine
-        print(f"hold setpoints {hold_at - killed:.3f} s after SIGKILL")
-        assert 0.3 < hold_at - killed < 1.0
+        # The deadman (0.5 s) counts from the last command, which a pilot
+        # starved of CPU may have sent well before the kill: the hold is timed
+        # from that command (seen here on the bus), with a margin for a busy
+        # machine; the exact bound is test_deadman_holds_within_its_bound_...
+        last = max(t for t in commands if t < hold_at)
+        print(f"hold setpoints {hold_at - last:.3f} s after the last command, {hold_at - killed:.3f} s after SIGKILL")
+        assert 0.35 < hold_at - last < 1.0 and hold_at - killed < 1.0
         assert len(stream) >= 10, "setpoints must keep streaming at >= 10 Hz without commands"
         asked = [m for m in ap.messages("COMMAND_LONG", 3.0, 5) if m.command == M.mav.MAV_CMD_DO_SET_MODE]
         assert asked and (asked[0].param2, asked[0].param3) == (5.0, 0.0), "ArduPilot LOITER is mode 5"
