@@ -282,7 +282,6 @@ def test_an_unfinished_run_travels_as_a_pack_and_resumes_on_a_new_machine(tmp_pa
     """A run stopped short of the budget, packed, resumed where the machine
     has no folder of it (a fresh clone): it goes on from the packed step
     with its replay, and its pack is removed once it has finished."""
-    import shutil
     import tarfile
 
     carry, record = tmp_path / "carry", tmp_path / "r" / "results.json"
@@ -323,7 +322,6 @@ def test_an_unfinished_run_travels_as_a_pack_and_resumes_on_a_new_machine(tmp_pa
     assert "finished, its pack removed" in out and not list(carry.iterdir())
 
     # a folder that holds a checkpoint is trained on, never replaced by a pack
-    shutil.rmtree(first / "sac-B-s0" / "tb", ignore_errors=True)
     navctl("experiment", "pack", "--root", str(first), "--budget", str(int(budget) + 1000), *common)
     held = json.loads(navctl("experiment", "plan", "--root", str(second), "--json", *common).stdout)["runs"]
     assert next(r["carried"] for r in held if r["name"] == "sac-B-s0") == steps
