@@ -46,14 +46,15 @@ def seed_spread(runs: list[list[tuple[int, float]]]) -> tuple[np.ndarray, np.nda
     return steps, values.mean(0), values.min(0), values.max(0)
 
 
-def curves_figure(groups: dict[str, list[list[tuple[int, float]]]], out: Path, ylabel: str, title: str,
-                  baselines: dict[str, float] | None = None,
-                  partial: dict[str, list[tuple[int, float]]] | None = None) -> None:
-    """Training curves (paper Fig. 5): per group the mean over its runs, with
-    the min-max spread shaded (`seed_spread`); `partial` runs (unfinished)
-    each as a thin dashed line of their own; baselines (greedy, say) as
-    dashed horizontal lines."""
-    fig, ax = plt.subplots(figsize=(8, 5))
+def draw_curves(ax: plt.Axes, groups: dict[str, list[list[tuple[int, float]]]],
+                baselines: dict[str, float] | None = None,
+                partial: dict[str, list[tuple[int, float]]] | None = None) -> None:
+    """Training curves (paper Fig. 5) on `ax`: per group the mean over its
+    runs, with the min-max spread shaded in the mean's colour (`seed_spread`;
+    left to itself matplotlib takes fills from a colour cycle of their own,
+    so a band would wear the colour of another group's line); `partial` runs
+    (unfinished) each as a thin dashed line of their own; baselines (greedy,
+    say) as dashed horizontal lines."""
     for label, value in (baselines or {}).items():
         ax.axhline(value, ls="--", color="grey", lw=1)
         ax.annotate(label, (0, value), xycoords=("axes fraction", "data"), xytext=(4, 3),
@@ -62,12 +63,20 @@ def curves_figure(groups: dict[str, list[list[tuple[int, float]]]], out: Path, y
         steps, mean, low, high = seed_spread(runs)
         if not len(steps):
             continue
-        ax.plot(steps, mean, label=f"{label} (n={len(runs)})")
+        (line,) = ax.plot(steps, mean, label=f"{label} (n={len(runs)})")
         if len(runs) > 1:
-            ax.fill_between(steps, low, high, alpha=0.2)
+            ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
     for label, curve in sorted((partial or {}).items()):
         steps, values = zip(*sorted(curve))
         ax.plot(steps, values, ls="--", lw=1, marker=".", ms=5, label=label)
+
+
+def curves_figure(groups: dict[str, list[list[tuple[int, float]]]], out: Path, ylabel: str, title: str,
+                  baselines: dict[str, float] | None = None,
+                  partial: dict[str, list[tuple[int, float]]] | None = None) -> None:
+    """`draw_curves` as a PNG at `out`."""
+    fig, ax = plt.subplots(figsize=(8, 5))
+    draw_curves(ax, groups, baselines, partial)
     ax.set_xlabel("env steps")
     ax.set_ylabel(ylabel)
     ax.set_title(title)

@@ -81,6 +81,24 @@ def test_fig5_averages_finished_seeds_and_draws_unfinished_ones_apart(tmp_path):
     assert (tmp_path / "f.png").stat().st_size > 10_000
 
 
+def test_fig5_shades_each_spread_in_its_own_mean_s_colour():
+    """Matplotlib gives fills a colour cycle of their own: unset, the second
+    group's band came out in the first group's colour (it did in Fig. 5)."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgb
+
+    from navctl.common.figures import draw_curves
+
+    two_seeds = [[(0, 0.1), (10, 0.5)], [(0, 0.3), (10, 0.9)]]
+    fig, ax = plt.subplots()
+    draw_curves(ax, {"adrq": [two_seeds[0]], "drq": two_seeds, "htaradrq": two_seeds})
+    lines = {line.get_label().split(" ")[0]: to_rgb(line.get_color()) for line in ax.get_lines()}
+    bands = [tuple(band.get_facecolor()[0][:3]) for band in ax.collections]
+    plt.close(fig)
+    assert len(set(lines.values())) == 3 and len(bands) == 2        # one band per group of several seeds
+    assert bands == [lines["drq"], lines["htaradrq"]]
+
+
 def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_tests(tmp_path):
     root, kept = tmp_path / "paper", tmp_path / "r" / "results.json"   # the report's record, written below
     args = ["experiment", "run", "--root", str(root), "--actors", "1", "--test-episodes", "3", "--record", str(kept)]
@@ -368,3 +386,4 @@ def test_a_bad_pack_is_refused_with_its_reason_and_writes_nothing(tmp_path, dama
     assert bad.returncode == 1 and reason in bad.stdout, bad.stdout
     assert not root.exists() or not list(root.rglob("*")), "nothing unpacked, no temporary folder left"
     assert not (tmp_path / "escaped.txt").exists() and archive.is_file() and (carry / "sac-C-s0.json").is_file()
+
