@@ -205,13 +205,19 @@ def _scenes_and_seed(out: Path, resume: bool, env: Optional[str], seed: Optional
     return saved_env, saved_seed
 
 
-def _envs(env: str) -> list[str]:
-    """The scenes of a comma list, checked here so a bad name fails before any work."""
+def _envs(env: str, actors: int | None = None) -> list[str]:
+    """The scenes of a comma list, checked here so a bad name fails before any
+    work; with `actors`, checked that they fly every scene (actor i flies
+    scene i mod the number of scenes, so fewer actors leave scenes unflown)."""
     from navctl.common.scenes import scene_spec
 
     envs = [e.strip() for e in env.split(",") if e.strip()]
     if not envs:
         _fail("--env names no scene")
+    scenes = len(dict.fromkeys(envs))
+    if actors is not None and actors < scenes:
+        _fail(f"{actors} actor(s) cannot fly {scenes} scenes ({env}): actor i flies scene i mod {scenes}, "
+              f"so give at least {scenes} actors")
     for e in envs:
         try:
             scene_spec(e)
@@ -252,7 +258,7 @@ def train(algo: str = AlgoOpt,
     from navctl.common import checkpoint
 
     env, seed = _scenes_and_seed(out, resume, env, seed)
-    envs = _envs(env)
+    envs = _envs(env, None if serial else actors)
     cfg = _config(algo, preset, steps, sets, resume, out)
     stop = _stop_on_signals()
     typer.echo(f"train {cfg.algo.name} on {env} ({preset} preset, {cfg.height}x{cfg.width}, batch "
@@ -375,7 +381,7 @@ def actors_cmd(n: int = typer.Option(2, "--n", min=1, help="training actor proce
     from navctl.common import protocol as P
     from navctl.common.bus import session_config
 
-    envs = _envs(env)
+    envs = _envs(env, n)
     connect = _default_connect(connect, zenoh_config)
     prefix = prefix or re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:48] or "actor"
     try:

@@ -230,7 +230,8 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
                                                            "--seed", str(spec.seed)]
         threads = [] if launch.threads is None else ["--threads", str(launch.threads)]
         log(f"{spec.name}: training from {state['steps']} to {budget} env steps")
-        rc = launch("train", *resume, "--steps", str(budget), "--actors", str(launch.actors), *threads,
+        actors = max(launch.actors, len(spec.env.split(",")))     # at least one actor per scene
+        rc = launch("train", *resume, "--steps", str(budget), "--actors", str(actors), *threads,
                     "--out", str(folder), log_file=log_file)
         if rc != 0 or progress(root, spec)["steps"] < budget:
             log(f"{spec.name}: stopped at {progress(root, spec)['steps']} steps (exit {rc}); run again to continue "

@@ -65,11 +65,19 @@ def test_bench_env_writes_figures(tmp_path):
     (("env", "rollout", "--env", "A", "--policy", "oracle", "--height", "36", "--width", "64"),
      "unknown baseline policy"),
     (("actors", "--n", "1", "--run", "r", "--connect", "garbage"), "Endpoints must be of the form"),
+    (("actors", "--n", "2", "--run", "r", "--env", "A,B,C"), "2 actor(s) cannot fly 3 scenes"),
 ])
 def test_bad_arguments_exit_2_with_a_clear_message(args, message):
     proc = navctl(*args, check=False)
     assert proc.returncode == 2 and message in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_train_refuses_fewer_actors_than_scenes_before_any_work(tmp_path):
+    """Actor i flies scene i mod 3: two actors on A,B,C would never fly C."""
+    out = tmp_path / "joint"
+    proc = navctl("train", "--env", "A,B,C", "--actors", "2", "--out", str(out), check=False)
+    assert proc.returncode == 2 and "cannot fly 3 scenes" in proc.stderr and not out.exists()
 
 
 @pytest.mark.parametrize("args", [

@@ -387,3 +387,20 @@ def test_a_bad_pack_is_refused_with_its_reason_and_writes_nothing(tmp_path, dama
     assert not root.exists() or not list(root.rglob("*")), "nothing unpacked, no temporary folder left"
     assert not (tmp_path / "escaped.txt").exists() and archive.is_file() and (carry / "sac-C-s0.json").is_file()
 
+
+def test_the_joint_run_trains_with_an_actor_per_scene(tmp_path):
+    """`--actors 2` is the protocol's default; the A+B+C run needs three, or
+    scene C is never flown in training."""
+    from navctl.experiment import Launcher, run_one
+
+    class Recording(Launcher):
+        def __call__(self, *args: str, log_file=None) -> int:
+            calls.append(args)
+            return 130                                  # as if stopped at once
+
+    calls: list[tuple[str, ...]] = []
+    specs = {r.name: r for r in protocol()}
+    for name in ("htaradrq-ABC-s0", "htaradrq-B-s0"):
+        assert not run_one(tmp_path, specs[name], 1000, Recording(actors=2), log=lambda m: None)
+    actors = [c[c.index("--actors") + 1] for c in calls]
+    assert actors == ["3", "2"] and calls[0][calls[0].index("--env") + 1] == "A,B,C"
