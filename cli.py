@@ -214,15 +214,15 @@ def _envs(env: str, actors: int | None = None) -> list[str]:
     envs = [e.strip() for e in env.split(",") if e.strip()]
     if not envs:
         _fail("--env names no scene")
-    scenes = len(dict.fromkeys(envs))
-    if actors is not None and actors < scenes:
-        _fail(f"{actors} actor(s) cannot fly {scenes} scenes ({env}): actor i flies scene i mod {scenes}, "
-              f"so give at least {scenes} actors")
     for e in envs:
         try:
             scene_spec(e)
         except ValueError as err:
             _fail(str(err))
+    scenes = len(dict.fromkeys(envs))
+    if actors is not None and actors < scenes:
+        _fail(f"{actors} actor(s) cannot fly {scenes} scenes ({env}): actor i flies scene i mod {scenes}, "
+              f"so give at least {scenes} actors")
     return envs
 
 
