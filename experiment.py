@@ -70,9 +70,13 @@ class RunSpec:
         return self.group != "baseline"
 
     @property
+    def scenes(self) -> list[str]:
+        return self.env.split(",")
+
+    @property
     def tests(self) -> list[tuple[str, int]]:
         """(scene, layout seed) of its final tests."""
-        scenes = [(s, 0) for s in self.env.split(",")]
+        scenes = [(s, 0) for s in self.scenes]
         if self.env == "A" and self.seed == 0 and (self.group, self.algo) in (("main", "htaradrq"),
                                                                                ("baseline", "greedy")):
             scenes += [("A", k) for k in UNSEEN_LAYOUTS]
@@ -230,7 +234,7 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
                                                            "--seed", str(spec.seed)]
         threads = [] if launch.threads is None else ["--threads", str(launch.threads)]
         log(f"{spec.name}: training from {state['steps']} to {budget} env steps")
-        actors = max(launch.actors, len(spec.env.split(",")))     # at least one actor per scene
+        actors = max(launch.actors, len(spec.scenes))     # at least one actor per scene
         rc = launch("train", *resume, "--steps", str(budget), "--actors", str(actors), *threads,
                     "--out", str(folder), log_file=log_file)
         if rc != 0 or progress(root, spec)["steps"] < budget:
