@@ -59,8 +59,8 @@ class LearnerOptions:
     checkpoint_every_s: float = 300.0
     status_every_s: float = 1.0
     log_every_s: float = 10.0
-    final_eval_wait_s: float = 300.0    # at the budget's end, wait this long for an evaluator's last report
-    expect_evaluator: bool = False      # wait for it even if it has not been seen yet (local actors)
+    final_eval_wait_s: float = 300.0    # at the budget's end, wait this long for the evaluators' last reports
+    expect_evaluator: bool = False      # one per scene, awaited even if not seen yet (local actors)
     queue_batches: int = 2_048
     slack: int = 500                    # transitions inserts may run ahead of updates (and back)
     device: str = "cpu"
@@ -70,6 +70,7 @@ class Learner:
     def __init__(self, cfg: TrainConfig, opts: LearnerOptions, env: str = "?", seed: int = 0,
                  log: Callable[[str], None] = print):
         self.opts, self.log = opts, log
+        self.scenes = [e for e in env.split(",") if e and e != "?"]
         out = Path(opts.out)
         if not opts.resume and (out / "checkpoints" / "latest").exists():
             raise checkpoint.CheckpointError(f"{out} already holds a run: pass --resume or another --out")
@@ -221,6 +222,15 @@ class Learner:
         c = self.algo.counters
         return sum(c.sub_updates) - int(self.start_sub.sum()), c.env_steps - self.start_steps
 
+    def _evaluated_scenes(self) -> set[str]:
+        """The scenes whose evaluation at the budget the learner waits for before
+        it stops: those of the evaluators seen, and with local actors (one
+        evaluator per scene) every scene of the run. Each is awaited apart, as a
+        joint run's evaluators report one after another and the first to report
+        must not end the run before the others' last point is on its curve."""
+        seen = {s.env for s in self.actor_stats.values() if s.role == "eval"}
+        return seen | set(self.scenes) if self.opts.expect_evaluator else seen
+
     def status(self, updates_per_s: float, ingest_per_s: float) -> P.LearnerStatus:
         c, ing = self.algo.counters, self.ingest.counts
         updates = sum(c.sub_updates)
@@ -298,13 +308,14 @@ class Learner:
         rate.add(t_log, c.env_steps)
         seen: dict[str, tuple[int, int]] = {}
         final_eval = self.cfg.total_steps // self.cfg.eval_every * self.cfg.eval_every
-        last_eval, budget_end = -1, None
+        last_eval: dict[str, int] = {}  # scene -> step of its newest evaluation report
+        budget_end = None
         try:
             while not stop() and self.error is None:
-                if c.env_steps >= self.cfg.total_steps:  # done, once an evaluator (if any) had its last say
+                if c.env_steps >= self.cfg.total_steps:  # done, once every evaluator had its last say
                     budget_end = budget_end or time.monotonic()
-                    evaluator = opts.expect_evaluator or any(s.role == "eval" for s in self.actor_stats.values())
-                    if (not evaluator or final_eval == 0 or last_eval >= final_eval  # 0: none was due
+                    if (final_eval == 0  # none was due
+                            or all(last_eval.get(e, -1) >= final_eval for e in self._evaluated_scenes())
                             or time.monotonic() - budget_end > opts.final_eval_wait_s):
                         break
                 time.sleep(opts.status_every_s)
@@ -315,7 +326,7 @@ class Learner:
                 status_pub.put(P.encode(st))
                 while not self.evals.empty():
                     r = self.evals.get()
-                    last_eval = max(last_eval, r.step)
+                    last_eval[r.env] = max(last_eval.get(r.env, -1), r.step)
                     boundary = r.step // self.cfg.eval_every
                     if boundary <= self.evaluated.get(r.env, -1):
                         self.log(f"eval @ {r.step} on {r.env}: a repeat of the one logged at this "

@@ -8,6 +8,7 @@ import os
 import re
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from navctl.common.env import UAVNavEnv
 from navctl.common.rollout import run_episode
 from navctl.learner.ingest import Ingest
 from navctl.learner.replay import Replay
+from navctl.learner.service import Learner, LearnerOptions
 from test_cli import NAVCTL
 from test_learning import TINY_NET
 
@@ -102,6 +104,39 @@ def test_train_with_local_actors(tmp_path):
     assert len(boundaries) == len(set(boundaries)), f"one evaluation per boundary: {[r['step'] for r in evals]}"
     repeats = re.findall(r"eval @ (\d+) on open: a repeat of the one logged at this 300-step boundary", proc.stdout)
     assert all(int(step) // 300 in before for step in repeats), "only boundaries evaluated before are repeats"
+
+
+def test_a_joint_run_waits_for_every_scenes_last_evaluation(tmp_path):
+    """A learner at its budget with local evaluators for "open" and "A" stops
+    only once both have reported the evaluation at the budget: the first to
+    report used to end the run, and the other scene's curve lost its last point."""
+    endpoint = free_tcp_endpoint()
+    cfg = preset("cpu", "drq", height=16, width=24, net=TINY_NET, total_steps=400, eval_every=200)
+    learner = Learner(cfg, LearnerOptions(run="joint", out=tmp_path / "joint", listen=[endpoint],
+                                          expect_evaluator=True), "open,A", 0, lambda _: None)
+    learner.algo.counters.env_steps = 400  # at the budget from the start
+    keys, stop, done, up = P.Keys("joint"), threading.Event(), threading.Event(), threading.Event()
+    threading.Thread(target=lambda: (learner.run(stop=stop.is_set), done.set()), daemon=True).start()
+    session = open_session("peer", connect=[endpoint])
+    try:
+        session.declare_subscriber(keys.learner_status, lambda _sample: up.set())
+        pub = session.declare_publisher(keys.eval_reports)
+
+        def report(env: str) -> None:
+            pub.put(P.encode(P.EvalReport(actor=f"eval-{env}", env=env, step=400, version=1, episodes=2,
+                                          success_rate=0.5, collision_rate=0.5, timeout_rate=0.0,
+                                          mean_collision_steps=3.0, mean_return=0.0, mean_steps=4.0)))
+
+        assert up.wait(60.0), "no learner status on the bus"
+        report("open")
+        assert not done.wait(4.0), "stopped before A's evaluator had its last say"
+        report("A")
+        assert done.wait(60.0), "still running after both scenes reported"
+    finally:
+        stop.set()
+        session.close()
+    evals = [json.loads(line) for line in (tmp_path / "joint" / "metrics.jsonl").read_text().splitlines()]
+    assert sorted(r["env"] for r in evals if r["kind"] == "eval" and r["step"] == 400) == ["A", "open"]
 
 
 def malformed(n: int):
