@@ -108,7 +108,8 @@ class Metrics:
         values = {k: v for k, v in result.to_dict().items() if k != "outcomes"}
         self.write("eval", step, values if env is None else {"env": env, **values},
                    None if env is None else f"eval/{env}")
-        self.log(f"eval @ {step}: success {result.success_rate:.0%}  collision {result.collision_rate:.0%}  "
+        where = "" if env is None else f" on {env}"
+        self.log(f"eval @ {step}{where}: success {result.success_rate:.0%}  collision {result.collision_rate:.0%}  "
                  f"timeout {result.timeout_rate:.0%}  mean return {result.mean_return:+.2f} "
                  f"({result.episodes} episodes)")
 

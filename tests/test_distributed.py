@@ -88,6 +88,7 @@ def test_train_with_local_actors(tmp_path):
     assert 0 < updates <= c["env_steps"] - 150 + 500
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert any(r["kind"] == "eval" and r["episodes"] == 2 for r in records)
+    assert re.search(r"eval @ \d+ on open: success \d+%", proc.stdout), "the log names each evaluation's scene"
     assert any(r["kind"] == "train" and r["lost_batches"] == 0 for r in records)
     assert json.loads((run / "run.json").read_text())["mode"] == "distributed"
     # resumed to a larger budget: the new evaluator's catch-up at once repeats the
