@@ -33,7 +33,10 @@ def test_the_update_leaves_the_parameters_of_the_plain_update(algo):
     got, want = _params(fast), _params(plain)
     assert got.keys() == want.keys()
     for name in want:
-        # equal to float rounding: oneDNN's channels-last kernels sum in another order than NCHW's
-        torch.testing.assert_close(got[name], want[name], rtol=1e-4, atol=1e-5, msg=name)
+        # equal to float rounding (oneDNN's channels-last kernels sum in another order than NCHW's:
+        # ~3e-8 here), where six updates move a parameter by up to ~1.5e-3 and a semantic
+        # difference (the actor on features from after the critic's step) shows as ~1e-4
+        diff = (got[name] - want[name]).abs().max().item()
+        assert diff < 1e-6, f"{name} differs by {diff:.2e}"
     unchanged = [n for n in want if n.startswith(("critic.", "actor.")) and torch.equal(want[n], initial[n])]
     assert not unchanged, f"the updates left {unchanged} as initialised: the comparison would prove nothing"
