@@ -160,9 +160,11 @@ def _parse_sets(sets: list[str]) -> dict:
     return out
 
 
-def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resume: bool, out: Path):
-    """The run's TrainConfig: a preset with --set overrides, or on --resume the
-    checkpoint's own config with them (networks cannot change then)."""
+def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resume: bool, out: Path,
+            variant: str = "paper"):
+    """The run's TrainConfig: a preset in a variant with --set overrides, or on
+    --resume the checkpoint's own config with them (networks cannot change
+    then; the variant is in the config's fields)."""
     from dataclasses import asdict
 
     from navctl.common import checkpoint
@@ -179,7 +181,7 @@ def _config(algo: str, preset: str, steps: Optional[int], sets: list[str], resum
             if asdict(cfg.net) != old["net"]:
                 _fail("--resume keeps the run's networks: net.* cannot change")
         else:
-            cfg = make_preset(preset, algo, **overrides)
+            cfg = make_preset(preset, algo, variant, **overrides)
     except (ValueError, TypeError, checkpoint.CheckpointError) as e:
         _fail(str(e))
     return cfg
@@ -232,16 +234,48 @@ def _run_name(out: Path) -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "-", out.resolve().name)[:64] or "run"
 
 
+def _threads(role: str, others: int, requested: Optional[int]):
+    """Decide and apply this process's torch threads (navctl.common.threads)
+    before torch is imported, and say so on the start-up line."""
+    from navctl.common.threads import apply, decide
+
+    plan = apply(decide(role, others, requested))
+    typer.echo(plan.line())
+    return plan
+
+
+def _train_others(actors: int, scenes: int) -> int:
+    """Busy processes `navctl train` starts beside its learner: the actors and
+    one evaluation actor per scene."""
+    return actors + scenes
+
+
+def _check_device(device: str) -> None:
+    """A torch device this machine has, or one line and exit 2."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except RuntimeError as e:
+        _fail(f"--device {device}: {e}")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        _fail(f"--device {device}: this machine has no CUDA device (torch {torch.__version__})")
+    if dev.type not in ("cpu", "cuda"):
+        _fail(f"--device {device}: use cpu or cuda")
+
+
 RunOpt = typer.Option(..., "--run", help="the run's name on the bus (letters, digits, _ and -)")
 AlgoOpt = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, htaradrq or switches a+b")
 SetOpt = typer.Option([], "--set", help="override a config field: key=value or net.key=value")
+VariantOpt = typer.Option("paper", "--variant", help="paper (the paper's update) or fast (one augmented view "
+                          "each, Eq. 2's estimates on one target trunk: README, \"Learner speed\")")
 
 
 @app.command()
 def train(algo: str = AlgoOpt,
           env: Optional[str] = typer.Option(None, "--env", "-e", help="scene(s): A, B, C, open; A,B,C spreads "
                                             "actors (default A; on --resume the run's own)"),
-          preset: str = typer.Option("cpu", help="cpu or paper"),
+          preset: str = typer.Option("cpu", help="cpu or paper"), variant: str = VariantOpt,
           steps: Optional[int] = typer.Option(None, help="env steps (default: the preset's)"),
           seed: Optional[int] = typer.Option(None, help="default 0; on --resume the run's own"),
           out: Path = typer.Option(..., "--out", "-o"),
@@ -250,8 +284,9 @@ def train(algo: str = AlgoOpt,
           serial: bool = typer.Option(False, "--serial", help="Algorithm 1 in this one process, no bus"),
           free_running: bool = typer.Option(False, help="update as fast as possible (no insert ratio)"),
           threads: Optional[int] = typer.Option(None, "--threads", min=1, help="the learner's torch threads "
-                                                "(default: every core; with --free-running the cores "
-                                                "less the actors, at least 1)"),
+                                                "(default: the cores less the actor processes started "
+                                                "beside it, at least 1; with --serial every core)"),
+          device: str = typer.Option("cpu", help="torch device of the updates (cuda on a GPU host)"),
           sets: list[str] = SetOpt) -> None:
     """Train one algorithm: a learner and N local actor processes over a
     loopback Zenoh bus (no router), or with --serial the one-process loop."""
@@ -259,26 +294,28 @@ def train(algo: str = AlgoOpt,
 
     env, seed = _scenes_and_seed(out, resume, env, seed)
     envs = _envs(env, None if serial else actors)
-    cfg = _config(algo, preset, steps, sets, resume, out)
+    cfg = _config(algo, preset, steps, sets, resume, out, variant)
+    if serial and (len(envs) > 1 or device != "cpu"):
+        _fail("--serial flies one scene on the CPU; several scenes or a GPU need actors")
     stop = _stop_on_signals()
     typer.echo(f"train {cfg.algo.name} on {env} ({preset} preset, {cfg.height}x{cfg.width}, batch "
-               f"{cfg.batch_size}) for {cfg.total_steps} steps -> {out}"
+               f"{cfg.batch_size}, replay ratio {cfg.replay_ratio:g}) for {cfg.total_steps} steps -> {out}"
                + ("" if serial else f" with {actors} actor process(es)"))
+    _threads("serial" if serial else "learner", 0 if serial else _train_others(actors, len(set(envs))), threads)
+    _check_device(device)
     try:
         if serial:
-            if len(envs) > 1:
-                _fail("--serial flies one scene; several need actors")
             from navctl.learner.serial import train_serial
 
             train_serial(cfg, envs[0], out, seed=seed, resume=resume, log=typer.echo, stop=stop.is_set)
         else:
-            _train_distributed(cfg, envs, out, seed, resume, actors, free_running, threads, stop)
+            _train_distributed(cfg, envs, out, seed, resume, actors, free_running, device, stop)
     except checkpoint.CheckpointError as e:
         _fail(str(e))
 
 
 def _train_distributed(cfg, envs: list[str], out: Path, seed: int, resume: bool, n: int, free_running: bool,
-                       threads: Optional[int], stop) -> None:
+                       device: str, stop) -> None:
     """One machine: the learner listens on a free loopback port, a supervisor
     thread keeps N actors (and one evaluation actor per scene) connected to it."""
     import threading
@@ -287,21 +324,10 @@ def _train_distributed(cfg, envs: list[str], out: Path, seed: int, resume: bool,
     from navctl.common.bus import free_tcp_endpoint
     from navctl.learner.service import Learner, LearnerOptions
 
-    import os
-
-    import torch
-
-    # Throttled to the learner's update ratio, actors idle most of the time and
-    # the learner is what limits training: it gets every core (README, the
-    # `--jobs N` paragraph of "Results": 6.0 against 8.0 env steps/s on 2 cores). Free
-    # running, the actors are busy too and keep a core each.
-    busy_actors = n if free_running else 0
-    torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) - busy_actors))
-    typer.echo(f"learner on {torch.get_num_threads()} torch thread(s)")
     endpoint = free_tcp_endpoint()
     run = _run_name(out)
     learner = Learner(cfg, LearnerOptions(run=run, out=out, listen=[endpoint], resume=resume,
-                                          free_running=free_running, expect_evaluator=True),
+                                          free_running=free_running, expect_evaluator=True, device=device),
                       ",".join(envs), seed, typer.echo)
     sup = Supervisor(actor_specs(run, envs, n, seed, [endpoint], None, evaluators=True), typer.echo)
     sup_stop = threading.Event()
@@ -320,6 +346,7 @@ app.add_typer(learner_app, name="learner")
 
 @learner_app.command("up")
 def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Option("cpu", help="cpu or paper"),
+               variant: str = VariantOpt,
                env: str = typer.Option("A", "--env", help="scene(s) the actors fly (recorded in run.json)"),
                out: Path = typer.Option(..., "--out", "-o"),
                listen: list[str] = typer.Option([], "--listen", help="endpoint(s) (default tcp/127.0.0.1:7447 "
@@ -332,6 +359,11 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
                max_policy_lag: int = typer.Option(5000, min=0, help="drop batches acted this many versions ago"),
                checkpoint_every: float = typer.Option(300.0, min=1.0, help="seconds between checkpoints"),
                device: str = typer.Option("cpu", help="torch device of the updates (cuda on a GPU host)"),
+               threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads (default: the "
+                                                     "cores less --local-actors, at least 1)"),
+               local_actors: int = typer.Option(0, "--local-actors", min=0, max=1024,
+                                                help="actor processes you run on this host beside it "
+                                                     "(`navctl actors`), so its threads leave them cores"),
                sets: list[str] = SetOpt) -> None:
     """Serve a run: take experience from any number of actors, update, publish
     weights, checkpoint; until its env-step budget or SIGINT/SIGTERM."""
@@ -345,8 +377,10 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
         P.check_name("run", run)
     except P.ProtocolError as e:
         _fail(str(e))
-    cfg = _config(algo, preset, steps, sets, resume, out)
+    cfg = _config(algo, preset, steps, sets, resume, out, variant)
     _envs(env)
+    _threads("learner", local_actors, threads)
+    _check_device(device)
     stop = _stop_on_signals()
     if not (listen or connect or zenoh_config):
         listen = ["tcp/127.0.0.1:7447"]
@@ -515,24 +549,55 @@ def _report(doc: dict, as_json: bool, out: Optional[Path]) -> None:
 
 @bench_app.command("learner")
 def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
-                  algo: str = typer.Option("htaradrq"), seconds: float = typer.Option(10.0, min=0.1),
-                  device: str = typer.Option("cpu", help="cpu or cuda"), sets: list[str] = SetOpt,
+                  algo: str = typer.Option("htaradrq"),
+                  variant: str = typer.Option("paper", "--variant", help="variant(s), comma-separated: paper, "
+                                              "fast; several are measured side by side"),
+                  seconds: float = typer.Option(5.0, min=0.1, help="seconds per round"),
+                  rounds: int = typer.Option(3, min=1, help="rounds per code tree and variant, interleaved"),
+                  device: str = typer.Option("cpu", help="cpu or cuda"),
+                  threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads (default: "
+                                                        "what `navctl train`'s learner takes on this machine)"),
+                  against: Optional[Path] = typer.Option(None, "--against", help="another checkout of navctl "
+                                                         "(e.g. `git worktree add /tmp/base main`): its paper "
+                                                         "update measured in the same run, rounds interleaved"),
+                  sets: list[str] = SetOpt,
                   json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
     """Sub-policy and master updates per second for a preset (with --set
-    overrides, e.g. net.encoder_dtype=bfloat16)."""
+    overrides), GFLOP/s achieved beside the machine's rate on the same op,
+    and speed-ups between variants or over another checkout."""
     from navctl.common.config import preset as make_preset
-    from navctl.learner.bench import bench_learner as run
 
+    variants = tuple(v.strip() for v in variant.split(",") if v.strip())
+    overrides = _parse_sets(sets)
     try:
-        cfg = make_preset(preset, algo, **_parse_sets(sets))
+        for v in variants or ("",):
+            make_preset(preset, algo, v, **overrides)
     except (ValueError, TypeError) as e:
         _fail(str(e))
-    report = run(cfg, seconds, device)
+    if against is not None and not (against / "learner" / "core.py").is_file():
+        _fail(f"--against {against}: not a navctl checkout (no learner/core.py)")
+    plan = _threads("bench learner", _train_others(2, 1), threads)
+    _check_device(device)
+    from navctl.learner.bench import bench_learner as run
+
+    report = run(preset, algo, overrides, variants, seconds, rounds, device, plan.torch_threads, against)
     for r in report["results"]:
         master = "-" if r["master_updates_per_s"] is None else f"{r['master_updates_per_s']:.1f}"
-        typer.echo(f"{r['algo']} {preset}: batch {r['batch_size']}, {r['height']}x{r['width']}, "
-                   f"K={r['averaged_k']}, encoder {r['encoder_dtype']}, {r['device_name']} ({r['torch_threads']} threads): "
-                   f"{r['sub_updates_per_s']:.1f} sub-policy updates/s, {master} master updates/s")
+        what = f"{algo} {preset}, {r['variant']}" + (f" ({r['tree']})" if r["tree"] != "this" else "")
+        typer.echo(f"{what}: {r['sub_updates_per_s']:.1f} sub-policy updates/s, {master} master updates/s "
+                   f"(median of {rounds} rounds, {r['device_name']}, {r['torch_threads']} thread(s)), "
+                   f"{r['sub_page_faults_per_update']:.0f} page faults per update")
+        if "sub_gflop_per_update" in r:
+            typer.echo(f"  batch {r['batch_size']}, {r['height']}x{r['width']}, K={r['averaged_k']}, views "
+                       f"{r['aug_views'][0]}+{r['aug_views'][1]}, {'one' if r['shared_target_trunk'] else 'K'} "
+                       f"target trunk(s), encoder {r['encoder_dtype']}: {r['sub_gflop_per_update']:.2f} GFLOP per "
+                       f"update ({r['sub_conv_share']:.0%} convolutions), {r['sub_gflops']:.1f} GFLOP/s achieved = "
+                       f"{r['sub_share_of_conv_peak']:.0%} of the same conv alone ({r['conv_gflops']:.1f}; a "
+                       f"float32 matmul {r['matmul_gflops']:.1f})")
+        if "sub_speedup" in r:
+            typer.echo(f"  speed-up over {r['speedup_against']}: {r['sub_speedup']:.2f}x sub-policy"
+                       + (f", {r['master_speedup']:.2f}x master" if "master_speedup" in r else "")
+                       + " (median of per-round ratios)")
     _write_json(json_out, report)
 
 

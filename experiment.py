@@ -26,7 +26,6 @@ The protocol:
 from __future__ import annotations
 
 import json
-import os
 import queue
 import shutil
 import signal
@@ -260,11 +259,14 @@ def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, job
     """The runs in the order given, `jobs` at a time. With one job a run's
     output is this process's; with several, each run (its own learner and
     actors) writes `ROOT/<name>.log` and its learner gets an equal share of the
-    cores (its actors idle most of the time, throttled by the learner's update
-    ratio). Once a run stops early (a stop, a failure) no further run starts.
-    True when every run finished."""
+    cores left after every job's actors and evaluator (navctl.common.threads:
+    each is a busy process, throttled or not). Once a run stops early (a stop,
+    a failure) no further run starts. True when every run finished."""
     if jobs > 1 and launch.threads is None:
-        launch = replace(launch, threads=max(1, (os.cpu_count() or 1) // jobs))
+        from navctl.common.threads import available_cores
+
+        busy = jobs * (launch.actors + 1)
+        launch = replace(launch, threads=max(1, (available_cores() - busy) // jobs))
     pending: "queue.Queue[RunSpec]" = queue.Queue()
     for spec in specs:
         pending.put(spec)

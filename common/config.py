@@ -96,7 +96,8 @@ class NetConfig:
 # int fields that may be 0; every other int field counts or sizes something
 # and must be >= 1, every float must be finite (rates and gamma also > 0)
 MAY_BE_ZERO = {"seed_steps", "aug_pad", "eps_decay_steps"}
-POSITIVE_FLOATS = {"gamma", "lr_sub", "lr_master", "tau"}
+POSITIVE_FLOATS = {"gamma", "lr_sub", "lr_master", "tau", "replay_ratio"}
+MAX_REPLAY_RATIO = 64.0  # updates per env step; beyond it a typo, not a schedule
 
 
 def _integer(v: Any) -> bool:
@@ -176,7 +177,8 @@ class TrainConfig:
     aug_pad: int = 4                     # random shift in pixels
     aug_targets: int = 2                 # DrQ K: augmented next observations per target
     aug_queries: int = 2                 # DrQ M: augmented observations per critic loss
-    update_every: int = 1                # env steps per sub-policy update
+    shared_target_trunk: bool = False    # Eq. 2's K estimates: K Q-head pairs on the Polyak target's one trunk
+    replay_ratio: float = 1.0            # sub-policy updates per env step after the seed phase (Table I: 1)
     eval_every: int = 5_000
     eval_episodes: int = 40
     checkpoint_every: int = 5_000
@@ -191,6 +193,9 @@ class TrainConfig:
         self.algo.validate()
         if self.gamma > 1 or self.tau > 1 or not 0 <= self.eps_end <= self.eps_start <= 1:
             raise ValueError("gamma and tau must be <= 1, and 0 <= eps_end <= eps_start <= 1")
+        if self.replay_ratio > MAX_REPLAY_RATIO:
+            raise ValueError(f"replay_ratio must be <= {MAX_REPLAY_RATIO:g} updates per env step, "
+                             f"got {self.replay_ratio!r}")
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2")
         if self.net.encoder_dtype not in ENCODER_DTYPES:
@@ -223,12 +228,16 @@ class TrainConfig:
         """`to_dict`'s inverse, for config.json, checkpoints and the weights
         message. ValueError naming what does not fit: a key unknown at any
         level, or values `validate` refuses. `algo_name` (written for
-        readers) follows from `algo`; `log_every`, retired, is in the files
-        of runs made before 2026-12-16 and means nothing now."""
+        readers) follows from `algo`; `log_every`, retired, means nothing
+        now; `update_every` (env steps per update) of older runs becomes
+        `replay_ratio` = 1 / update_every."""
         if not isinstance(d, dict) or not isinstance(d.get("net", {}), dict) or \
                 not isinstance(d.get("algo", {}), dict):
             raise ValueError("a config is a mapping, with mappings under net and algo")
         top = {k: v for k, v in d.items() if k not in ("algo_name", "log_every")}
+        if "update_every" in top and "replay_ratio" not in top:
+            every = top.pop("update_every")
+            top["replay_ratio"] = 1.0 / every if _integer(every) and every >= 1 else every
         net, algo = dict(top.pop("net", {})), top.pop("algo", {})
         _refuse_unknown(top, net, algo)
         if "strides" in net:
@@ -252,11 +261,28 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def preset(name: str, algo: str | Switches = "htaradrq", **overrides: Any) -> TrainConfig:
-    """A preset for an algorithm, with field overrides (`net` as a dict)."""
+# Variants are data too: how much of DrQ's and Eq. 2's arithmetic an update
+# spends, beside the resolution a preset sets. "paper" is the paper's form;
+# "fast" keeps every mechanism but spends a fraction of it (README, "Learner
+# speed", for what each change costs and gains):
+# - one augmented view for the target and one for the critic loss, DrQ-v2's
+#   published choice (DrQ averaged K=2 and M=2);
+# - Eq. 2's K estimates as K Q-head pairs on one trunk, the Polyak target's:
+#   the averaging still damps the heads' overestimation, the K-1 trunk passes
+#   (over half an update's arithmetic) are saved.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "fast": {"aug_targets": 1, "aug_queries": 1, "shared_target_trunk": True},
+}
+
+
+def preset(name: str, algo: str | Switches = "htaradrq", variant: str = "paper", **overrides: Any) -> TrainConfig:
+    """A preset for an algorithm in a variant, with field overrides (`net` as a dict)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
-    data = {**PRESETS[name], **overrides}
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+    data = {**PRESETS[name], **VARIANTS[variant], **overrides}
     net_fields = {**PRESETS[name].get("net", {}), **overrides.get("net", {})}
     _refuse_unknown({k: v for k, v in data.items() if k != "net"}, net_fields, {})
     net = NetConfig(**{k: tuple(v) if k == "strides" else v for k, v in net_fields.items()})

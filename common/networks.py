@@ -26,7 +26,26 @@ from torch import nn
 from navctl.common.config import NetConfig, Switches
 
 STATE_DIM = 3
+# oneDNN's fused convolution + pointwise op (what torch.compile emits on CPU),
+# present in CPU builds of torch with oneDNN; without it the ReLU runs apart.
+FUSED_CONV_RELU = getattr(getattr(torch.ops, "mkldnn", None), "_convolution_pointwise", None) \
+    if torch.backends.mkldnn.is_available() else None
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # as DrQ
+
+
+def encoder_input(frames: torch.Tensor, recurrent: bool) -> torch.Tensor:
+    """uint8 windows (B, T, H, W) -> the encoder's float input in [-0.5, 0.5],
+    channels-last: one 1-channel image per frame (B*T, 1, H, W) when
+    recurrent, else the T frames stacked as channels (B, T, H, W).
+
+    A separate step so that a batch is converted once and read by every
+    critic that encodes it (the online critic and K estimates of the
+    averaged target all see the same view)."""
+    b, t, h, w = frames.shape
+    x = frames.to(torch.float32, copy=True).div_(255.0).sub_(0.5)
+    if recurrent:
+        return x.reshape(b * t, h, w, 1).permute(0, 3, 1, 2)  # channels-last: strides (HW, 1, W, 1)
+    return x.contiguous(memory_format=torch.channels_last)
 
 
 class Encoder(nn.Module):
@@ -36,7 +55,10 @@ class Encoder(nn.Module):
     Weights and input are channels-last (NHWC): oneDNN's CPU convolutions run
     these small one-channel frames faster so (README, "Learner speed").
     Checkpoints and weight messages store tensors contiguous, so the layout
-    never leaves the process.
+    never leaves the process. Where no gradient is wanted (target values,
+    acting) on the CPU in float32, each ReLU is fused into its convolution
+    (oneDNN's conv+ReLU kernel: the same numbers, one pass over the
+    activations less).
 
     With dtype "bfloat16" the convs (most of an update's time) run under
     autocast: weights stay float32, the pooled features come out float32, so
@@ -55,8 +77,15 @@ class Encoder(nn.Module):
         self.bfloat16 = dtype == "bfloat16"
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: `encoder_input`'s layout (any other is converted) -> (N, filters)."""
+        x = x.contiguous(memory_format=torch.channels_last)
+        if FUSED_CONV_RELU and not torch.is_grad_enabled() and not self.bfloat16 and x.device.type == "cpu":
+            for conv in self.convs[::2]:
+                x = FUSED_CONV_RELU(x, conv.weight, conv.bias, conv.padding, conv.stride, conv.dilation,
+                                    conv.groups, "relu", [None], "")
+            return x.mean(dim=(2, 3))
         with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bfloat16):
-            y = self.convs(x.contiguous(memory_format=torch.channels_last))
+            y = self.convs(x)
         return y.float().mean(dim=(2, 3))
 
 
@@ -86,11 +115,14 @@ class Trunk(nn.Module):
             self.att_b = nn.Parameter(torch.zeros(net.frames))
 
     def forward(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        b, t, h, w = frames.shape
-        x = frames.float() / 255.0 - 0.5
+        """uint8 windows (B, T, H, W) -> (U, W)."""
+        return self.encode(encoder_input(frames, self.recurrent))
+
+    def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The same from `encoder_input(frames, self.recurrent)`."""
         if not self.recurrent:
             return self.encoder(x), None
-        feats = self.encoder(x.reshape(b * t, 1, h, w)).reshape(b, t, -1)
+        feats = self.encoder(x).reshape(-1, self.frames, self.encoder.out_dim)
         out, _ = self.lstm(feats)  # (B, T, hidden): h_i for every window position
         if not self.attention:
             return out[:, -1], None
@@ -117,7 +149,12 @@ class Critic(nn.Module):
         self.q1, self.q2 = mlp(d, net.hidden, 1), mlp(d, net.hidden, 1)
 
     def features(self, frames: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        context, weights = self.trunk(frames)
+        """uint8 windows and states -> trunk features [U, state] and attention."""
+        return self.encode(encoder_input(frames, self.trunk.recurrent), state)
+
+    def encode(self, x: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The same from a converted view (`encoder_input`), which several critics may share."""
+        context, weights = self.trunk.encode(x)
         return torch.cat([context, state], dim=-1), weights
 
     def q(self, feats: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

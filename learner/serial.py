@@ -2,7 +2,8 @@
 
 Per env step (navctl.common.rollout): the agent acts (random in the seed
 phase), the transition goes to the active sub-policy's ring, that sub-policy
-is updated once; finished N-step segments go to the master ring (Eq. 8). At
+is updated `replay_ratio` times (on average: 0.25 is one update every fourth
+step); finished N-step segments go to the master ring (Eq. 8). At
 each episode end the master is updated 30 times. Evaluation (deterministic policy, greedy master) every `eval_every`
 steps on its own env instance; checkpoints at the first episode end after
 every `checkpoint_every` steps and at the end, so a resumed run starts a fresh
@@ -57,15 +58,23 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
     def mode() -> tuple[str, float]:
         return ("random" if c.env_steps < cfg.seed_steps else "explore"), algo.epsilon()
 
+    credit = state.get("update_credit", 0.0)  # updates owed, `replay_ratio` more after each step
+
     def after_step(d) -> None:
-        nonlocal next_eval
+        nonlocal next_eval, credit
         random_phase = c.env_steps < cfg.seed_steps
         c.env_steps += 1
-        if not random_phase and c.env_steps % cfg.update_every == 0:
-            metrics.add_update(algo.update_sub(d.sub_policy))
+        if not random_phase:
+            credit += cfg.replay_ratio
+            while credit >= 1.0:
+                credit -= 1.0
+                metrics.add_update(algo.update_sub(d.sub_policy))
         if c.env_steps >= next_eval:
             next_eval += cfg.eval_every
             metrics.eval(c.env_steps, evaluate(algo, eval_env, cfg.eval_episodes))
+
+    def saved() -> dict:
+        return {"agent_rng": agent.rng.bit_generator.state, "next_eval": next_eval, "update_credit": credit}
 
     while c.env_steps < cfg.total_steps and not stop():
         ep = run_episode(env, agent, algo.replay, seed * 1_000_003 + c.episodes, mode, after_step)
@@ -75,9 +84,9 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
         metrics.episode(c, ep.ret, ep.info, algo.epsilon())
         if c.env_steps >= next_ckpt or c.env_steps >= cfg.total_steps:
             next_ckpt = (c.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-            algo.save(out, {"agent_rng": agent.rng.bit_generator.state, "next_eval": next_eval})
+            algo.save(out, saved())
     if stop():
-        algo.save(out, {"agent_rng": agent.rng.bit_generator.state, "next_eval": next_eval})
+        algo.save(out, saved())
     metrics.close()
     env.close()
     eval_env.close()

@@ -93,7 +93,7 @@ class Learner:
         # navctl) refills `seed_steps` transitions (with the policy) first, as a
         # fresh one does with random actions.
         refill = 0 if self.algo.replay.transitions else cfg.seed_steps
-        self.limiter = RateLimiter(None if opts.free_running else 1.0 / cfg.update_every,
+        self.limiter = RateLimiter(None if opts.free_running else cfg.replay_ratio,
                                    min_inserts=refill, slack=opts.slack)
         c = self.algo.counters
         self.start_sub, self.start_steps = np.array(c.sub_updates), c.env_steps
@@ -189,7 +189,7 @@ class Learner:
             did = False
             if self.limiter.may_update(*self._since_start()):
                 done = np.array(c.sub_updates) - self.start_sub
-                deficit = np.array(self.ingest.per_sub) / cfg.update_every - done
+                deficit = np.array(self.ingest.per_sub) * cfg.replay_ratio - done
                 for k in np.argsort(-deficit):
                     if algo.update_sub(int(k)) is not None:
                         did = True

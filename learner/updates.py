@@ -4,7 +4,9 @@ Eq. 1-3 and Algorithm 1 line 22) and the DQN master (Eq. 10).
 Averaged estimate (Eq. 2), as Averaged-DQN does it: the K estimates are the
 current Polyak target and the K-1 most recent snapshots of it, kept in a ring
 whose oldest entry is replaced by a copy of the target every C updates. So
-K = 1 is exactly DrQ's target. For each estimate k,
+K = 1 is exactly DrQ's target. With `shared_target_trunk` (the fast
+variant) the estimates are the K snapshots' Q heads on the Polyak target's
+trunk features. For each estimate k,
 V_k(s') = min(Q1, Q2)_k(s', a') - alpha * log pi(a'|s') with one a' ~ pi(s')
 shared by all k, and Q_target = r + gamma * (1 - terminated) * mean_k V_k(s').
 A time-limit truncation is not terminal: it bootstraps like any other step.
@@ -20,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from navctl.common.config import TrainConfig
-from navctl.common.networks import Master, SubPolicy
+from navctl.common.networks import Master, SubPolicy, encoder_input
 from navctl.learner.augment import random_shift
 from navctl.learner.replay import Batch
 
@@ -57,35 +59,49 @@ class SubLearner:
         return [self.target] + (list(self.snapshots) if self.cfg.effective_k > 1 else [])
 
     def _views(self, frames: torch.Tensor, n: int, gen: torch.Generator | None) -> list[torch.Tensor]:
-        """n augmented views of a batch of windows (DrQ), or the batch itself."""
-        if not self.cfg.algo.augment:
-            return [frames]
-        return [random_shift(frames, self.cfg.aug_pad, gen) for _ in range(n)]
+        """n augmented views of a batch of windows (DrQ), or the batch itself,
+        each converted once to the encoder's input (`encoder_input`)."""
+        shifted = [random_shift(frames, self.cfg.aug_pad, gen) for _ in range(n)] if self.cfg.algo.augment \
+            else [frames]
+        return [encoder_input(f, self.cfg.algo.recurrent) for f in shifted]
 
     @torch.no_grad()
     def target_value(self, next_frames: torch.Tensor, next_state: torch.Tensor,
                      reward: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
-        """Q_target of Eq. 2 for one view of s'."""
-        feats, _ = self.policy.critic.features(next_frames, next_state)
+        """Q_target of Eq. 2 for one view of s' (uint8 windows)."""
+        return self._target_value(encoder_input(next_frames, self.cfg.algo.recurrent), next_state, reward,
+                                  terminated)
+
+    def _target_value(self, view: torch.Tensor, next_state: torch.Tensor, reward: torch.Tensor,
+                      terminated: torch.Tensor) -> torch.Tensor:
+        """The same from a converted view, which the online critic and every
+        estimate read."""
+        feats, _ = self.policy.critic.encode(view, next_state)
         a_next, log_pi = self.policy.actor.sample(feats)
+        shared = self.target.encode(view, next_state)[0] if self.cfg.shared_target_trunk else None
         values = []
         for critic in self.estimates():
-            tf, _ = critic.features(next_frames, next_state)
+            tf = shared if shared is not None else critic.encode(view, next_state)[0]
             q1, q2 = critic.q(tf, a_next)
             values.append(torch.min(q1, q2) - self.alpha * log_pi)  # Eq. 3
         v = torch.stack(values).mean(0)
         return reward + self.cfg.gamma * (1.0 - terminated) * v
 
     def update(self, batch: Batch, gen: torch.Generator | None = None) -> dict[str, float]:
+        """Random numbers in this order: the target views' shifts, the query
+        views' shifts (from `gen`), then a' ~ pi(s') per target view and the
+        actor's sample (torch's global generator)."""
         cfg = self.cfg
-        targets = [self.target_value(nf, batch.next_state, batch.reward, batch.terminated)
-                   for nf in self._views(batch.next_frames, cfg.aug_targets, gen)]
-        q_target = torch.stack(targets).mean(0)
+        target_views = self._views(batch.next_frames, cfg.aug_targets, gen)
+        query_views = self._views(batch.frames, cfg.aug_queries, gen)
+        with torch.no_grad():
+            q_target = torch.stack([self._target_value(v, batch.next_state, batch.reward, batch.terminated)
+                                    for v in target_views]).mean(0)
 
         critic_loss = torch.zeros((), device=self.device)
         query_feats = []
-        for frames in self._views(batch.frames, cfg.aug_queries, gen):  # Eq. 1 per query view
-            feats, _ = self.policy.critic.features(frames, batch.state)
+        for view in query_views:  # Eq. 1 per query view
+            feats, _ = self.policy.critic.encode(view, batch.state)
             q1, q2 = self.policy.critic.q(feats, batch.action)
             critic_loss = critic_loss + F.mse_loss(q1, q_target) + F.mse_loss(q2, q_target)
             query_feats.append(feats)

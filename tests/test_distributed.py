@@ -25,6 +25,7 @@ from navctl.common.bus import free_tcp_endpoint, open_session
 from navctl.common.config import preset
 from navctl.common.env import UAVNavEnv
 from navctl.common.rollout import run_episode
+from navctl.common.threads import decide
 from navctl.learner.ingest import Ingest
 from navctl.learner.replay import Replay
 from navctl.learner.service import Learner, LearnerOptions
@@ -75,17 +76,19 @@ def test_train_with_local_actors(tmp_path):
     run = tmp_path / "dist"
     proc = subprocess.run([NAVCTL, "train", "--actors", "2", "--algo", "htaradrq", "--env", "open", "--steps", "500",
                            "--out", str(run), "--set", "seed_steps=150", "--set", "eval_every=300",
-                           "--set", "eval_episodes=2", *TINY_SETS], capture_output=True, text=True, timeout=400)
+                           "--set", "eval_episodes=2", "--set", "replay_ratio=0.5", *TINY_SETS],
+                          capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "with 2 actor process(es)" in proc.stdout and "checkpoint at step" in proc.stdout
-    # throttled actors idle: the learner gets every core by default
-    assert f"learner on {os.cpu_count() or 1} torch thread(s)" in proc.stdout
+    # the learner leaves the 2 actors and the evaluator their cores
+    assert decide("learner", others=3).line() in proc.stdout and "replay ratio 0.5" in proc.stdout
     state = checkpoint.read_state(run)["state"]
     c = state["counters"]
     assert c["env_steps"] >= 500 and c["episodes"] > 0 and c["master_updates"] > 0
     updates = sum(c["sub_updates"])
-    # the samples-per-insert limiter: about one update per env step after the seed phase
-    assert 0 < updates <= c["env_steps"] - 150 + 500
+    # the samples-per-insert limiter: half an update per env step after the seed phase, within
+    # its slack of 500 transitions (at the ratio 1 it would allow up to 850 here)
+    assert 0 < updates <= 0.5 * (c["env_steps"] - 150 + 500)
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert any(r["kind"] == "eval" and r["episodes"] == 2 for r in records)
     assert re.search(r"eval @ \d+ on open: success \d+%", proc.stdout), "the log names each evaluation's scene"

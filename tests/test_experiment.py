@@ -8,6 +8,7 @@ import os
 
 import pytest
 
+from navctl.common.threads import available_cores
 from navctl.experiment import TABLE_III, _cell, protocol
 from test_cli import navctl
 
@@ -108,8 +109,9 @@ def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_test
     for name, scene in (("sac-B-s0", "B"), ("sac-C-s0", "C")):
         assert plan[name]["steps"] >= 300 and plan[name]["tests_done"] == [scene] and plan[name]["complete"]
         log = (root / f"{name}.log").read_text()    # with --jobs each run logs to its own file
-        threads = max(1, (os.cpu_count() or 1) // 2)   # an equal share of the cores
-        assert f"train sac on {scene}" in log and f"learner on {threads} torch thread(s)" in log
+        # an equal share of the cores left after both jobs' actor and evaluator
+        threads = max(1, (available_cores() - 2 * 2) // 2)
+        assert f"train sac on {scene}" in log and f"learner: {threads} torch thread(s) (--threads)" in log
     assert plan["greedy-B"]["complete"] and plan["greedy-B"]["steps"] == 0      # a baseline: tested, not trained
     greedy = json.loads((root / "greedy-B" / "test-B.json").read_text())
     assert greedy["policy"] == "greedy" and greedy["episodes"] == 3 and greedy["seed"] == 0

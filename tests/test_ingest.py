@@ -109,8 +109,11 @@ def test_wrong_frame_size_is_refused():
 
 
 @pytest.mark.parametrize("actors", [1, 4])
-def test_rate_limiter_holds_the_ratio_whatever_the_actor_count(actors):
-    lim = RateLimiter(ratio=1.0, min_inserts=100, slack=50)
+@pytest.mark.parametrize("ratio", [1.0, 0.25, 2.0])
+def test_rate_limiter_holds_the_ratio_whatever_the_actor_count(actors, ratio):
+    """The replay ratio (updates per inserted transition) holds within the
+    slack whether actors or the learner are the faster side."""
+    lim = RateLimiter(ratio=ratio, min_inserts=100, slack=50)
     rng = np.random.default_rng(actors)
     inserts = updates = 0
     for _ in range(20_000):  # actors offer 1-3 transitions each tick, the trainer tries 2 updates
@@ -122,6 +125,6 @@ def test_rate_limiter_holds_the_ratio_whatever_the_actor_count(actors):
             if lim.may_update(updates, inserts):
                 updates += 1
     assert inserts > 1000
-    assert abs(updates - (inserts - 100)) <= 50 + 3 * actors
+    assert abs(updates - ratio * (inserts - 100)) <= ratio * (50 + 3 * actors) + 1
     free = RateLimiter(ratio=None)
     assert free.may_update(10 ** 9, 0) and free.may_insert(0, 10 ** 9)

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from navctl.common.agent import Agent, to_u8
-from navctl.common.config import ALGOS, TABLE_III, Switches, preset, switches_from
+from navctl.common.config import ALGOS, TABLE_III, Switches, TrainConfig, preset, switches_from
 from navctl.common.networks import Encoder, SubPolicy, Trunk
 from navctl.learner.augment import random_shift
 from navctl.learner.core import HTARADrQ
@@ -276,3 +276,35 @@ def test_weights_blob_round_trip_and_refusals():
         dst.load_weights(save(t))
     assert dst.weights_blob() == before  # refused weights changed nothing
     assert src.weights_blob() != blob
+
+
+def test_older_configs_update_every_becomes_the_replay_ratio():
+    d = tiny("drq").to_dict()
+    del d["replay_ratio"]
+    assert TrainConfig.from_dict({**d, "update_every": 4}).replay_ratio == 0.25
+    assert TrainConfig.from_dict({**d, "update_every": 1}).replay_ratio == 1.0
+    with pytest.raises(ValueError, match="replay_ratio must be a finite number > 0"):
+        TrainConfig.from_dict({**d, "update_every": 0})
+
+
+def test_the_fast_variants_estimates_are_k_head_pairs_on_the_target_trunk():
+    cfg = tiny("adrq", averaged_k=3, shared_target_trunk=True)
+    assert preset("cpu", "htaradrq", "fast").shared_target_trunk and preset("cpu", "htaradrq", "fast").aug_queries == 1
+    learner = SubLearner(cfg)
+    for i, net in enumerate(learner.estimates()):  # make the K estimates differ
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(0.05 * (i + 1))
+    b = batch_of(cfg)
+    torch.manual_seed(7)
+    got = learner.target_value(b.next_frames, b.next_state, b.reward, b.terminated)
+    torch.manual_seed(7)
+    a_next, log_pi = learner.policy.actor.sample(learner.policy.critic.features(b.next_frames, b.next_state)[0])
+    shared, _ = learner.target.features(b.next_frames, b.next_state)   # one trunk: the Polyak target's
+    values = [torch.min(*critic.q(shared, a_next)) - cfg.alpha * log_pi for critic in learner.estimates()]
+    torch.testing.assert_close(got, b.reward + cfg.gamma * sum(values) / 3)
+    own = [torch.min(*c.q(c.features(b.next_frames, b.next_state)[0], a_next)) - cfg.alpha * log_pi
+           for c in learner.estimates()]
+    assert not torch.allclose(got, b.reward + cfg.gamma * sum(own) / 3)   # not the paper's K trunks
+    with pytest.raises(ValueError, match="unknown variant"):
+        preset("cpu", "htaradrq", "turbo")

@@ -290,3 +290,39 @@ def test_progress_rate_is_steady_over_its_window_and_forgets_the_seed_phase():
     late = seen[60:]
     assert all(abs(r - 3.2) < 0.15 for r in late), (min(late), max(late))
     assert len(rate.samples) <= 32  # old samples leave the window
+
+
+@pytest.mark.parametrize("ratio", [0.25, 2.0])
+def test_the_replay_ratio_sets_updates_per_env_step(tmp_path, ratio):
+    """`replay_ratio` sub-policy updates per env step after the seed phase
+    (the paper's 1 by default), carried through a resume."""
+    run = tmp_path / "run"
+    first = train_serial(quick("drq", replay_ratio=ratio, total_steps=200), "open", run, seed=0, log=quiet)
+    c = first.counters
+    assert sum(c.sub_updates) == int(ratio * (c.env_steps - 80))
+    assert checkpoint.config_of(run).replay_ratio == ratio
+    cont = train_serial(checkpoint.config_of(run).__class__.from_dict(
+        {**checkpoint.config_of(run).to_dict(), "total_steps": 330}), "open", run, seed=0, resume=True, log=quiet)
+    assert sum(cont.counters.sub_updates) == int(ratio * (cont.counters.env_steps - 80))
+
+
+def test_replay_ratio_is_kept_on_resume_and_refused_out_of_range(tmp_path):
+    run = tmp_path / "cli"
+    sets = ["--set", "height=16", "--set", "width=24", "--set", "batch_size=8", "--set", "seed_steps=40",
+            "--set", "eval_every=1000", "--set", "checkpoint_every=50", "--set", "net.filters=8",
+            "--set", "net.lstm_hidden=16", "--set", "net.hidden=32", "--set", "net.strides=[2,1,1,1]"]
+
+    def navctl(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([NAVCTL, *args], capture_output=True, text=True, timeout=600)
+
+    proc = navctl("train", "--serial", "--algo", "drq", "--env", "open", "--steps", "80", "--out", str(run),
+                  "--threads", "1", "--set", "replay_ratio=0.5", *sets)
+    assert proc.returncode == 0, proc.stderr
+    assert "replay ratio 0.5" in proc.stdout and "serial: 1 torch thread(s) (--threads)" in proc.stdout
+    proc = navctl("train", "--serial", "--resume", "--steps", "120", "--out", str(run))
+    assert proc.returncode == 0, proc.stderr
+    assert "replay ratio 0.5" in proc.stdout          # kept, not the preset's 1
+    assert checkpoint.config_of(run).replay_ratio == 0.5
+    for bad in ("0", "-1", "nan", "inf", "1e9"):
+        proc = navctl("train", "--serial", "--resume", "--out", str(run), "--set", f"replay_ratio={bad}")
+        assert proc.returncode == 2 and "replay_ratio must be" in proc.stderr, (bad, proc.stderr)

@@ -1,0 +1,111 @@
+"""How many torch threads a process takes, decided once at its start.
+
+Why this exists (README, "Learner speed"): torch starts one OpenMP thread per
+core, and OpenMP threads spin while they wait. Beside any other busy process
+(actors, evaluators, a second `--jobs` run) a team of two spinning threads on
+two cores runs at a few percent of its speed, and one preempted member stalls
+the whole team at every barrier. So every command that runs torch asks
+`decide` with the cores it really has (affinity and cgroup quota, not the
+host's count) and the busy processes it starts beside itself, then `apply`s
+the answer before torch is imported and prints `ThreadPlan.line()`.
+
+- torch threads = the cores left after the other busy processes, at least 1
+  (`--threads` overrides it, and is honoured in every mode);
+- where the process shares cores (others, or more threads than cores asked
+  for), OpenMP waits passively (OMP_WAIT_POLICY=PASSIVE): a waiting thread
+  sleeps instead of burning the core an actor needs;
+- glibc's allocator keeps freed memory instead of returning it to the kernel
+  after each update (each update allocates and frees the same ~100 MB; given
+  back, every reuse page-faults it in again: ~5,000 minor faults per update).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import math
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+# glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_KEEP_BYTES = 1 << 30   # free memory below this stays with the process
+_MMAP_BYTES = 1 << 25   # allocations below this come from the heap (32 MiB, glibc's ceiling on 64-bit)
+
+
+def available_cores() -> int:
+    """Cores this process may run on: its CPU affinity, capped by a cgroup v2
+    (or v1) CPU quota such as a container's `--cpus`."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    quota = _cgroup_quota()
+    return max(1, min(cores, math.ceil(quota))) if quota else max(1, cores)
+
+
+def _cgroup_quota() -> float | None:
+    try:
+        text = Path("/sys/fs/cgroup/cpu.max").read_text().split()
+        if text and text[0] != "max":
+            return int(text[0]) / int(text[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        q = int(Path("/sys/fs/cgroup/cpu/cpu.cfs_quota_us").read_text())
+        p = int(Path("/sys/fs/cgroup/cpu/cpu.cfs_period_us").read_text())
+        return q / p if q > 0 and p > 0 else None
+    except (OSError, ValueError):
+        return None
+
+
+@dataclass(frozen=True)
+class ThreadPlan:
+    role: str          # who decides: "learner", "serial", "bench", ...
+    cores: int         # cores the process has
+    others: int        # busy processes it starts beside itself
+    torch_threads: int
+    requested: bool    # --threads gave the count
+
+    @property
+    def shared(self) -> bool:
+        """Whether the cores are shared, so OpenMP must not spin."""
+        return self.others > 0 or self.torch_threads > self.cores
+
+    def line(self) -> str:
+        why = "--threads" if self.requested else \
+            f"{self.cores} core(s) less {self.others} busy process(es) beside it, at least 1"
+        wait = "passive (cores shared)" if self.shared else "active (cores to itself)"
+        return f"{self.role}: {self.torch_threads} torch thread(s) ({why}); OpenMP wait {wait}"
+
+
+def decide(role: str, others: int = 0, requested: int | None = None, cores: int | None = None) -> ThreadPlan:
+    cores = available_cores() if cores is None else cores
+    threads = requested if requested is not None else max(1, cores - others)
+    return ThreadPlan(role, cores, others, threads, requested is not None)
+
+
+def apply(plan: ThreadPlan) -> ThreadPlan:
+    """Set up this process as `plan` says. OMP_WAIT_POLICY is read when
+    OpenMP loads (with torch), so where torch is already imported it cannot
+    change any more; the environment still carries it to spawned children."""
+    if plan.shared:
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    keep_freed_memory()
+    import torch
+
+    torch.set_num_threads(plan.torch_threads)
+    return plan
+
+
+def keep_freed_memory() -> bool:
+    """Tell glibc's malloc to keep freed memory (see the module docstring);
+    False where the C library is not glibc."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return all(mallopt(param, value) == 1 for param, value in
+               ((_M_MMAP_THRESHOLD, _MMAP_BYTES), (_M_TRIM_THRESHOLD, _KEEP_BYTES), (_M_TOP_PAD, 64 << 20)))
