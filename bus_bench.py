@@ -30,7 +30,7 @@ import numpy as np
 
 from navctl.common import protocol as P
 from navctl.common.bus import free_tcp_endpoint, open_session
-from navctl.common.config import TrainConfig, preset
+from navctl.common.config import TrainConfig, preset, variant_of
 from navctl.common.env_bench import machine_info
 
 BATCH = 64  # transitions per message, about what an actor sends
@@ -167,6 +167,12 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float) -> dict
     from navctl.actors.supervisor import Supervisor, actor_specs
     from navctl.learner.service import Learner, LearnerOptions
 
+    import torch
+
+    from navctl.common.threads import decide
+
+    threads = decide("learner", others=actors).torch_threads   # as `navctl train --actors N` decides
+    torch.set_num_threads(threads)
     endpoint, run = free_tcp_endpoint(), f"bench-system-{actors}"
     with tempfile.TemporaryDirectory() as out:
         learner = Learner(cfg, LearnerOptions(run=run, out=Path(out), listen=[endpoint], log_every_s=1e9,
@@ -191,15 +197,17 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float) -> dict
         sup_stop.set()
     begin, end = marks[len(marks) // 3], marks[-1]
     dt = end[0] - begin[0]
-    return {"actors": actors, "env_steps_per_s": (end[1] - begin[1]) / dt, "updates_per_s": (end[2] - begin[2]) / dt,
+    return {"actors": actors, "learner_threads": threads, "variant": variant_of(cfg),
+            "env_steps_per_s": (end[1] - begin[1]) / dt, "updates_per_s": (end[2] - begin[2]) / dt,
             "policy_lag": float(np.mean([m[3] for m in marks[len(marks) // 3:]])),
             "actor_reported_steps_per_s": float(np.mean([m[4] for m in marks[len(marks) // 3:]]))}
 
 
-def bench_system(env: str = "A", actor_counts=(1, 2, 4), seconds: float = 60.0) -> dict[str, Any]:
+def bench_system(env: str = "A", actor_counts=(1, 2, 4), seconds: float = 60.0,
+                 variant: str = "paper") -> dict[str, Any]:
     from navctl.common.env_bench import bench_one
 
-    train = preset("cpu", "htaradrq", seed_steps=500, total_steps=10 ** 9)
+    train = preset("cpu", "htaradrq", variant, seed_steps=500, total_steps=10 ** 9)
     rows = [_system_run(train, env, n, seconds) for n in actor_counts]
     # one actor, learner idle (seed phase all along): the bus's share of an actor's step
     idle = _system_run(preset("cpu", "htaradrq", seed_steps=10 ** 9, total_steps=10 ** 9), env, 1, seconds / 2)

@@ -298,8 +298,11 @@ def train(algo: str = AlgoOpt,
     if serial and (len(envs) > 1 or device != "cpu"):
         _fail("--serial flies one scene on the CPU; several scenes or a GPU need actors")
     stop = _stop_on_signals()
-    typer.echo(f"train {cfg.algo.name} on {env} ({preset} preset, {cfg.height}x{cfg.width}, batch "
-               f"{cfg.batch_size}, replay ratio {cfg.replay_ratio:g}) for {cfg.total_steps} steps -> {out}"
+    from navctl.common.config import variant_of
+
+    typer.echo(f"train {cfg.algo.name} on {env} ({preset} preset, {variant_of(cfg)} variant, {cfg.height}x"
+               f"{cfg.width}, batch {cfg.batch_size}, replay ratio {cfg.replay_ratio:g}) for {cfg.total_steps} "
+               f"steps -> {out}"
                + ("" if serial else f" with {actors} actor process(es)"))
     _threads("serial" if serial else "learner", 0 if serial else _train_others(actors, len(set(envs))), threads)
     _check_device(device)
@@ -601,6 +604,91 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
     _write_json(json_out, report)
 
 
+@bench_app.command("time-to-success")
+def bench_time_to_success(out: Path = typer.Option(..., "--out", "-o", help="a new folder for the run and its log"),
+                          env: str = typer.Option("A", "--env"),
+                          target: float = typer.Option(0.9, min=0.01, max=1.0, help="success rate to reach"),
+                          minutes: float = typer.Option(15.0, min=0.5, max=24 * 60.0, help="wall-clock limit"),
+                          variant: str = VariantOpt,
+                          actors: int = typer.Option(2, "--actors", min=1, max=256),
+                          eval_every: int = typer.Option(1000, min=100, help="env steps between evaluations "
+                                                         "(the main job's 5,000 gives one point in 10 minutes)"),
+                          eval_episodes: int = typer.Option(40, min=1, max=1000),
+                          sets: list[str] = SetOpt,
+                          label: Optional[str] = typer.Option(None, help="this run's name in the figure"),
+                          compare: list[Path] = typer.Option([], "--compare", help="earlier results (JSON) drawn "
+                                                             "beside this one"),
+                          json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here"),
+                          png: Optional[Path] = typer.Option(None, "--png", help="the curve against wall-clock "
+                                                             "minutes")) -> None:
+    """Wall-clock time until the main job (`make run`: HTARADrQ, cpu preset,
+    a local learner and N actors) reaches a success rate on a scene; the
+    success-against-time curve as JSON and PNG."""
+    from navctl.learner.time_bench import time_to_success
+
+    _envs(env)
+    earlier = {}
+    for path in compare:
+        try:
+            doc = json.loads(path.read_text())
+            earlier[doc.get("label") or path.stem] = [(p["seconds"], p["success_rate"]) for p in doc["curve"]]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            _fail(f"--compare {path}: not a time-to-success result ({e})")
+    train_args = ("--algo", "htaradrq", "--preset", "cpu", "--variant", variant, "--actors", str(actors),
+                  "--set", f"eval_every={eval_every}", "--set", f"eval_episodes={eval_episodes}",
+                  *[a for item in sets for a in ("--set", item)])
+    try:
+        report = time_to_success(out, env, target, minutes, train_args, typer.echo)
+    except FileExistsError as e:
+        _fail(str(e))
+    report["label"] = label or " ".join([variant, *sets])
+    got = report["time_to_target_s"]
+    typer.echo(f"{report['label']}: " + (f"{target:.0%} on {env} after {got / 60:.1f} min ({report['steps_at_target']} "
+                                          f"env steps)" if got is not None else
+                                          f"{target:.0%} on {env} not reached in {minutes:g} min")
+               + (f"; {report['env_steps_per_s']} env steps/s" if report["env_steps_per_s"] else ""))
+    if png is not None:
+        from navctl.common.figures import time_curves_figure
+
+        runs = {**earlier, report["label"]: [(p["seconds"], p["success_rate"]) for p in report["curve"]]}
+        time_curves_figure(runs, target, png, f"time to {target:.0%} success on {env}")
+        typer.echo(f"wrote {png}")
+    _write_json(json_out, report)
+
+
+@bench_app.command("gpu")
+def bench_gpu(out: Path = typer.Option(..., "--out", "-o", help="a new folder for the training run"),
+              device: Optional[str] = typer.Option(None, help="default cuda where there is one, else cpu"),
+              tiny: bool = typer.Option(False, "--tiny", help="tiny networks and frames: the path, not the figures "
+                                        "(what the test suite runs on a CPU)"),
+              actors: Optional[int] = typer.Option(None, "--actors", min=1, max=256,
+                                                   help="default: the cores less 4, at most 12"),
+              minutes: float = typer.Option(3.0, min=0.1, max=30.0, help="length of the training run"),
+              json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
+    """A GPU host's figures in one command (under ten minutes): paper and cpu
+    preset updates/s, paper and fast variants, and a short training run's env
+    steps/s with as many actors as the cores allow."""
+    import torch
+
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    _check_device(device)
+    plan = _threads("bench gpu", 0, None)
+    from navctl.learner.gpu_bench import bench_gpu as run
+
+    try:
+        report = run(out, device, tiny, actors, minutes, plan.torch_threads, typer.echo)
+    except FileExistsError as e:
+        _fail(str(e))
+    for r in report["learner"]:
+        typer.echo(f"{r['preset']} preset, {r['variant']}: {r['sub_updates_per_s']:.1f} sub-policy updates/s, "
+                   f"{r['master_updates_per_s']:.1f} master updates/s on {r['device_name']} "
+                   f"({r['sub_gflops']:.0f} GFLOP/s)")
+    t = report["training"]
+    typer.echo(f"training, cpu preset, {t['actors']} actors: {t.get('env_steps_per_s') or 0:.1f} env steps/s, "
+               f"{t.get('updates_per_s') or 0:.1f} updates/s (learner's last progress record)")
+    _write_json(json_out, report)
+
+
 @bench_app.command("transport")
 def bench_transport(actors: str = typer.Option("1,2,4", help="receiver counts for the weight broadcast"),
                     json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
@@ -620,15 +708,18 @@ def bench_transport(actors: str = typer.Option("1,2,4", help="receiver counts fo
 
 @bench_app.command("system")
 def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Option("1,2,4"),
-                 seconds: float = typer.Option(60.0, min=0.1, help="per actor count"),
+                 seconds: float = typer.Option(60.0, min=0.1, help="per actor count"), variant: str = VariantOpt,
                  json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
     """Learner + N actors training (cpu preset): aggregate env steps/s,
     updates/s, policy lag; and an actor's speed against the bare env."""
+    counts = tuple(int(n) for n in actors.split(","))
+    _threads("bench system", max(counts), None)   # each run sets its learner's own count, as train would
     from navctl.bus_bench import bench_system as run
 
-    report = run(env, tuple(int(n) for n in actors.split(",")), seconds)
+    report = run(env, counts, seconds, variant)
     for r in report["training"]:
-        typer.echo(f"{r['actors']} actor(s): {r['env_steps_per_s']:.1f} env steps/s, {r['updates_per_s']:.1f} "
+        typer.echo(f"{r['actors']} actor(s), learner on {r['learner_threads']} thread(s), {r['variant']} variant: "
+                   f"{r['env_steps_per_s']:.1f} env steps/s, {r['updates_per_s']:.1f} "
                    f"updates/s, policy lag {r['policy_lag']:.0f} versions")
     typer.echo(f"one actor, learner idle: {report['idle_learner_actor_steps_per_s']:.0f} steps/s vs bare env "
                f"{report['bare_env_steps_per_s']:.0f} (ratio {report['actor_bus_ratio']:.2f}, goal >= 0.9)")

@@ -276,6 +276,17 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
+def variant_of(cfg: TrainConfig) -> str:
+    """The name of the variant whose fields `cfg` has, or "custom"."""
+    base = TrainConfig()
+    for name, fields_ in reversed(list(VARIANTS.items())):   # "paper" (no fields) last
+        if all(getattr(cfg, k) == v for k, v in fields_.items()) and \
+                all(getattr(cfg, k) == getattr(base, k) for other in VARIANTS.values() for k in other
+                    if k not in fields_):
+            return name
+    return "custom"
+
+
 def preset(name: str, algo: str | Switches = "htaradrq", variant: str = "paper", **overrides: Any) -> TrainConfig:
     """A preset for an algorithm in a variant, with field overrides (`net` as a dict)."""
     if name not in PRESETS:

@@ -159,3 +159,23 @@ def attention_moment(agent, env, seed: int, moment: str, out: Path) -> str:
     attention_figure(frames, weights, a * env.cfg.yaw_rate_max_deg, top, out,
                      f"{agent.cfg.algo.name} on {env.scene.key}, episode seed {seed}, {moment} ({info['outcome']})")
     return info["outcome"]
+
+
+def time_curves_figure(runs: dict[str, list[tuple[float, float]]], target: float, out: Path, title: str) -> None:
+    """Success rate against wall-clock minutes, one line per labelled run,
+    with the target as a dashed line (`navctl bench time-to-success`)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, points in runs.items():
+        if points:
+            minutes, success = zip(*points)
+            ax.plot(np.array(minutes) / 60.0, 100 * np.array(success), marker="o", label=label)
+    ax.axhline(100 * target, color="grey", linestyle="--", linewidth=1, label=f"target {target:.0%}")
+    ax.set_xlabel("wall-clock minutes")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)

@@ -199,8 +199,12 @@ class Replay:
         f, s = self.store.windows(ring.obs[j], self.frames)
         nf, ns = self.store.windows(ring.next_obs[j], self.frames)
 
+        to_gpu = torch.device(device).type == "cuda"
+
         def t(x: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(x, device=device)
+            """On a GPU through page-locked memory, so the copy runs asynchronously."""
+            tensor = torch.from_numpy(np.ascontiguousarray(x))
+            return tensor.pin_memory().to(device, non_blocking=True) if to_gpu else tensor
 
         col = (lambda x: t(x.astype(np.float32)).unsqueeze(1))
         return Batch(frames=t(f), state=t(s), action=t(ring.action[j]), reward=col(ring.reward[j]),

@@ -1,0 +1,56 @@
+"""`navctl bench gpu`: what a GPU host is for, measured in one command that
+fits in ten minutes of device time (GPU machines are lent briefly):
+
+1. the paper preset's sub-policy and master updates/s, paper and fast
+   variants side by side (`bench learner --preset paper --device cuda`);
+2. the same for the cpu preset;
+3. a short training run of the main job's algorithm on the GPU learner with
+   as many actor processes as the host's cores allow (the cores less four:
+   the learner, its evaluator, the bus and the system), its env steps/s and
+   updates/s from the learner's own progress records.
+
+`--tiny` shrinks every network and frame so that the same script runs on a
+CPU in the test suite; the figures are then meaningless, the path is not.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+from navctl.common.threads import available_cores
+from navctl.learner.bench import bench_learner
+from navctl.learner.time_bench import time_to_success
+
+TINY_SETS: dict[str, Any] = {"height": 16, "width": 24, "batch_size": 8,
+                             "net": {"filters": 8, "strides": (2, 1, 1, 1), "lstm_hidden": 16, "hidden": 32,
+                                     "master_hidden": 32}}
+
+
+def _as_set_args(sets: dict[str, Any]) -> list[str]:
+    args = []
+    for key, value in sets.items():
+        if key == "net":
+            args += [a for k, v in value.items() for a in ("--set", f"net.{k}={list(v) if isinstance(v, tuple) else v}")]
+        else:
+            args += ["--set", f"{key}={value}"]
+    return args
+
+
+def bench_gpu(out: Path, device: str, tiny: bool = False, actors: int | None = None, train_minutes: float = 3.0,
+              threads: int = 1, log: Callable[[str], None] = print) -> dict[str, Any]:
+    sets = TINY_SETS if tiny else {}
+    seconds, rounds = (0.5, 1) if tiny else (5.0, 2)
+    learner = []
+    for name in ("paper", "cpu"):
+        log(f"updates/s, {name} preset, on {device} ...")
+        learner += bench_learner(name, "htaradrq", dict(sets), ("paper", "fast"), seconds, rounds, device,
+                                 threads)["results"]
+    n = actors or max(1, min(12, available_cores() - 4))
+    log(f"training on {device} with {n} actor process(es) for {train_minutes:g} min ...")
+    train_args = ("--algo", "htaradrq", "--preset", "cpu", "--device", device, "--actors", str(n),
+                  "--set", "eval_every=1000000", *_as_set_args(sets))
+    run = time_to_success(Path(out) / "train", "A", None, train_minutes, train_args, log)
+    return {"benchmark": "gpu", "device": device, "tiny": tiny, "learner": learner,
+            "training": {"actors": n, "minutes": train_minutes, "exit_code": run["exit_code"],
+                         "command": run["command"], **run["last_progress"]}}

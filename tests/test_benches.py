@@ -1,0 +1,46 @@
+"""The throughput benchmarks run end to end (tiny sizes: the path, not the
+figures, which these shared machines could not make meaningful anyway)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+from test_cli import NAVCTL
+from test_distributed import TINY_SETS
+
+
+def navctl(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([NAVCTL, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_time_to_success_stops_at_the_target_and_draws_the_curve(tmp_path):
+    out, result, png = tmp_path / "run", tmp_path / "t.json", tmp_path / "t.png"
+    proc = navctl("bench", "time-to-success", "--out", str(out), "--env", "open", "--target", "0.01",
+                  "--minutes", "4", "--eval-every", "200", "--eval-episodes", "2", "--actors", "1",
+                  "--set", "seed_steps=100", *TINY_SETS, "--label", "tiny", "--json", str(result), "--png", str(png))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(result.read_text())
+    assert doc["curve"] and all(p["seconds"] > 0 for p in doc["curve"])
+    if doc["time_to_target_s"] is not None:     # an untrained policy may not succeed once in 4 minutes
+        assert doc["curve"][-1]["success_rate"] >= 0.01 and doc["time_to_target_s"] == doc["curve"][-1]["seconds"]
+        assert "1% on open after" in proc.stdout
+    assert doc["exit_code"] == 0 and (out / "run" / "checkpoints" / "latest").is_file()   # stopped cleanly
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    again = navctl("bench", "time-to-success", "--out", str(out), "--minutes", "1")
+    assert again.returncode == 2 and "exists" in again.stderr
+
+
+def test_the_gpu_script_runs_on_a_cpu_with_tiny_sizes(tmp_path):
+    out = tmp_path / "gpu.json"
+    proc = navctl("bench", "gpu", "--device", "cpu", "--tiny", "--actors", "1", "--minutes", "0.6",
+                  "--out", str(tmp_path / "gpu"), "--json", str(out))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    rows = {(r["preset"], r["variant"]): r for r in doc["learner"]}
+    assert set(rows) == {("paper", "paper"), ("paper", "fast"), ("cpu", "paper"), ("cpu", "fast")}
+    assert all(r["sub_updates_per_s"] > 0 and r["master_updates_per_s"] > 0 for r in rows.values())
+    assert rows[("cpu", "fast")]["sub_gflop_per_update"] < rows[("cpu", "paper")]["sub_gflop_per_update"] / 2
+    assert doc["training"]["exit_code"] == 0 and doc["training"]["env_steps_per_s"] > 0
+    proc = navctl("bench", "gpu", "--device", "cuda:99", "--out", str(tmp_path / "x"), "--tiny")
+    assert proc.returncode == 2 and "--device cuda:99" in proc.stderr and "Traceback" not in proc.stderr
