@@ -1,9 +1,13 @@
 # The two set-up commands of the README. Each creates (or reuses) the virtual
 # environment in .venv, reinstalling it when pyproject.toml changes.
 #   make run   - the main job on its embedded default: HTARADrQ on scene A,
-#                cpu preset, a local learner and 2 actor processes on a
-#                loopback Zenoh bus (no router), in runs/main (resumed if it
-#                exists; Ctrl-C stops it with a checkpoint, `make run` continues)
+#                cpu preset, fast variant at a replay ratio of 0.25 (README,
+#                "Learner speed": the fastest measured way to a good policy on
+#                a 2-core machine; VARIANT=paper REPLAY_RATIO=1 for the
+#                paper's schedule), a local learner and 2 actor processes on
+#                a loopback Zenoh bus (no router), in runs/main (resumed if it
+#                exists; Ctrl-C stops it with a checkpoint, `make run`
+#                continues)
 #   make test  - the test suite (what .ci/run calls)
 #   make demo  - the quick look: every scene flown by the baselines
 PYTHON ?= python3
@@ -14,6 +18,8 @@ STAMP := $(VENV)/.installed
 
 RUN_DIR ?= runs/main
 ACTORS ?= 2
+VARIANT ?= fast
+REPLAY_RATIO ?= 0.25
 
 .PHONY: run test demo venv clean
 
@@ -29,7 +35,8 @@ run: $(STAMP)
 	if [ -f $(RUN_DIR)/checkpoints/latest ]; then \
 		$(VENV)/bin/navctl train --resume --actors $(ACTORS) --out $(RUN_DIR); \
 	else \
-		$(VENV)/bin/navctl train --algo htaradrq --env A --preset cpu --actors $(ACTORS) --out $(RUN_DIR); \
+		$(VENV)/bin/navctl train --algo htaradrq --variant $(VARIANT) --set replay_ratio=$(REPLAY_RATIO) \
+			--env A --preset cpu --actors $(ACTORS) --out $(RUN_DIR); \
 	fi
 
 demo: $(STAMP)

@@ -161,7 +161,8 @@ def bench_transport(actor_counts=(1, 2, 4), presets=("cpu", "paper")) -> dict[st
     return {"benchmark": "transport", "machine": machine_info(), "ingestion": rows, "broadcast": bcast}
 
 
-def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float) -> dict[str, Any]:
+def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float,
+                threads: int | None = None) -> dict[str, Any]:
     """A learner and `actors` actor processes for `seconds`; the figures from
     the learner's status and the actors' stats over the last two thirds."""
     from navctl.actors.supervisor import Supervisor, actor_specs
@@ -171,7 +172,7 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float) -> dict
 
     from navctl.common.threads import decide
 
-    threads = decide("learner", others=actors).torch_threads   # as `navctl train --actors N` decides
+    threads = decide("learner", others=actors, requested=threads).torch_threads   # as `train --actors N` decides
     torch.set_num_threads(threads)
     endpoint, run = free_tcp_endpoint(), f"bench-system-{actors}"
     with tempfile.TemporaryDirectory() as out:
@@ -197,18 +198,18 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float) -> dict
         sup_stop.set()
     begin, end = marks[len(marks) // 3], marks[-1]
     dt = end[0] - begin[0]
-    return {"actors": actors, "learner_threads": threads, "variant": variant_of(cfg),
+    return {"actors": actors, "learner_threads": threads, "variant": variant_of(cfg), "replay_ratio": cfg.replay_ratio,
             "env_steps_per_s": (end[1] - begin[1]) / dt, "updates_per_s": (end[2] - begin[2]) / dt,
             "policy_lag": float(np.mean([m[3] for m in marks[len(marks) // 3:]])),
             "actor_reported_steps_per_s": float(np.mean([m[4] for m in marks[len(marks) // 3:]]))}
 
 
-def bench_system(env: str = "A", actor_counts=(1, 2, 4), seconds: float = 60.0,
-                 variant: str = "paper") -> dict[str, Any]:
+def bench_system(env: str = "A", actor_counts=(1, 2, 4), seconds: float = 60.0, variant: str = "paper",
+                 threads: int | None = None, sets: dict[str, Any] | None = None) -> dict[str, Any]:
     from navctl.common.env_bench import bench_one
 
-    train = preset("cpu", "htaradrq", variant, seed_steps=500, total_steps=10 ** 9)
-    rows = [_system_run(train, env, n, seconds) for n in actor_counts]
+    train = preset("cpu", "htaradrq", variant, **{"seed_steps": 500, **(sets or {}), "total_steps": 10 ** 9})
+    rows = [_system_run(train, env, n, seconds, threads) for n in actor_counts]
     # one actor, learner idle (seed phase all along): the bus's share of an actor's step
     idle = _system_run(preset("cpu", "htaradrq", seed_steps=10 ** 9, total_steps=10 ** 9), env, 1, seconds / 2)
     bare = bench_one(env, 36, 64, 3000)["env_steps_per_s"]

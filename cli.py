@@ -709,16 +709,28 @@ def bench_transport(actors: str = typer.Option("1,2,4", help="receiver counts fo
 @bench_app.command("system")
 def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Option("1,2,4"),
                  seconds: float = typer.Option(60.0, min=0.1, help="per actor count"), variant: str = VariantOpt,
+                 threads: Optional[int] = typer.Option(None, "--threads", min=1, help="the learner's torch threads "
+                                                       "(default: as `navctl train` decides for each count)"),
+                 sets: list[str] = SetOpt,
                  json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
-    """Learner + N actors training (cpu preset): aggregate env steps/s,
-    updates/s, policy lag; and an actor's speed against the bare env."""
+    """Learner + N actors training (cpu preset, with --set overrides such as
+    replay_ratio=0.25): aggregate env steps/s, updates/s, policy lag; and an
+    actor's speed against the bare env."""
+    from navctl.common.config import preset as make_preset
+
     counts = tuple(int(n) for n in actors.split(","))
-    _threads("bench system", max(counts), None)   # each run sets its learner's own count, as train would
+    overrides = _parse_sets(sets)
+    try:
+        make_preset("cpu", "htaradrq", variant, **overrides)
+    except (ValueError, TypeError) as e:
+        _fail(str(e))
+    _threads("bench system", max(counts), threads)   # each run sets its learner's own count, as train would
     from navctl.bus_bench import bench_system as run
 
-    report = run(env, counts, seconds, variant)
+    report = run(env, counts, seconds, variant, threads, overrides)
     for r in report["training"]:
-        typer.echo(f"{r['actors']} actor(s), learner on {r['learner_threads']} thread(s), {r['variant']} variant: "
+        typer.echo(f"{r['actors']} actor(s), learner on {r['learner_threads']} thread(s), {r['variant']} variant, "
+                   f"replay ratio {r['replay_ratio']:g}: "
                    f"{r['env_steps_per_s']:.1f} env steps/s, {r['updates_per_s']:.1f} "
                    f"updates/s, policy lag {r['policy_lag']:.0f} versions")
     typer.echo(f"one actor, learner idle: {report['idle_learner_actor_steps_per_s']:.0f} steps/s vs bare env "

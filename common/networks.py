@@ -79,7 +79,8 @@ class Encoder(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: `encoder_input`'s layout (any other is converted) -> (N, filters)."""
         x = x.contiguous(memory_format=torch.channels_last)
-        if FUSED_CONV_RELU and not torch.is_grad_enabled() and not self.bfloat16 and x.device.type == "cpu":
+        if FUSED_CONV_RELU and not torch.is_grad_enabled() and not self.bfloat16 and x.device.type == "cpu" \
+                and not torch.jit.is_tracing():  # an ONNX export traces the plain ops, which it knows
             for conv in self.convs[::2]:
                 x = FUSED_CONV_RELU(x, conv.weight, conv.bias, conv.padding, conv.stride, conv.dilation,
                                     conv.groups, "relu", [None], "")
