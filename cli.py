@@ -607,7 +607,7 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
 @bench_app.command("time-to-success")
 def bench_time_to_success(out: Path = typer.Option(..., "--out", "-o", help="a new folder for the run and its log"),
                           env: str = typer.Option("A", "--env"),
-                          target: float = typer.Option(0.9, min=0.01, max=1.0, help="success rate to reach"),
+                          target: float = typer.Option(0.9, min=0.0, max=1.0, help="success rate to reach"),
                           minutes: float = typer.Option(15.0, min=0.5, max=24 * 60.0, help="wall-clock limit"),
                           variant: str = VariantOpt,
                           actors: int = typer.Option(2, "--actors", min=1, max=256),

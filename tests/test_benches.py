@@ -16,15 +16,15 @@ def navctl(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
 
 def test_time_to_success_stops_at_the_target_and_draws_the_curve(tmp_path):
     out, result, png = tmp_path / "run", tmp_path / "t.json", tmp_path / "t.png"
-    proc = navctl("bench", "time-to-success", "--out", str(out), "--env", "open", "--target", "0.01",
+    # a target of 0 is met by the first evaluation: the run must stop there, cleanly
+    proc = navctl("bench", "time-to-success", "--out", str(out), "--env", "open", "--target", "0",
                   "--minutes", "4", "--eval-every", "200", "--eval-episodes", "2", "--actors", "1",
                   "--set", "seed_steps=100", *TINY_SETS, "--label", "tiny", "--json", str(result), "--png", str(png))
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads(result.read_text())
-    assert doc["curve"] and all(p["seconds"] > 0 for p in doc["curve"])
-    if doc["time_to_target_s"] is not None:     # an untrained policy may not succeed once in 4 minutes
-        assert doc["curve"][-1]["success_rate"] >= 0.01 and doc["time_to_target_s"] == doc["curve"][-1]["seconds"]
-        assert "1% on open after" in proc.stdout
+    assert len(doc["curve"]) >= 1 and all(p["seconds"] > 0 for p in doc["curve"])
+    assert doc["time_to_target_s"] == doc["curve"][0]["seconds"] and doc["wall_s"] < 4 * 60
+    assert "0% on open after" in proc.stdout
     assert doc["exit_code"] == 0 and (out / "run" / "checkpoints" / "latest").is_file()   # stopped cleanly
     assert png.read_bytes()[:4] == b"\x89PNG"
     again = navctl("bench", "time-to-success", "--out", str(out), "--minutes", "1")
