@@ -28,13 +28,9 @@ TINY_SETS: dict[str, Any] = {"height": 16, "width": 24, "batch_size": 8,
 
 
 def _as_set_args(sets: dict[str, Any]) -> list[str]:
-    args = []
-    for key, value in sets.items():
-        if key == "net":
-            args += [a for k, v in value.items() for a in ("--set", f"net.{k}={list(v) if isinstance(v, tuple) else v}")]
-        else:
-            args += ["--set", f"{key}={value}"]
-    return args
+    """`--set key=value` arguments for `navctl train` (net fields as net.key)."""
+    flat = {**{k: v for k, v in sets.items() if k != "net"}, **{f"net.{k}": v for k, v in sets.get("net", {}).items()}}
+    return [a for k, v in flat.items() for a in ("--set", f"{k}={list(v) if isinstance(v, tuple) else v}")]
 
 
 def bench_gpu(out: Path, device: str, tiny: bool = False, actors: int | None = None, train_minutes: float = 3.0,
