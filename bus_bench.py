@@ -33,7 +33,7 @@ from navctl.common.bus import free_tcp_endpoint, open_session
 from navctl.common.config import TrainConfig, preset, variant_of
 from navctl.common.env_bench import machine_info
 
-BATCH = 64  # transitions per message, about what an actor sends
+BATCH = P.MAX_BATCH  # transitions per message: the most an actor may send
 
 
 def _experience_stream(height: int, width: int, messages: int) -> list[bytes]:
@@ -143,7 +143,7 @@ def broadcast(preset_name: str, actors: int, repeats: int = 10) -> dict[str, Any
     latencies = []
     for v in range(repeats + 1):  # the first is a warm-up
         sent = time.time()
-        pub.put(P.encode(P.Weights(version=v, algo="htaradrq", config=cfg.to_json(), tensors=blob)))
+        pub.put(P.encode(P.Weights(learner="bench", version=v, algo="htaradrq", config=cfg.to_json(), tensors=blob)))
         arrivals = [times.get(timeout=60)[1] for _ in procs]
         if v:
             latencies.append(max(arrivals) - sent)

@@ -62,7 +62,7 @@ class ActorSpec:
     zenoh_config: str | None = None
     role: str = "train"           # or "eval"
     restarts: int = 0
-    batch: int = 32               # sub transitions per Experience message
+    batch: int = 32               # sub transitions per Experience message (at most P.MAX_BATCH)
     buffer: int = 64              # batches kept while the learner is away
     stats_every_s: float = 2.0
 
@@ -75,19 +75,63 @@ class ConfigChanged(Exception):
     """The learner now trains another configuration: exit, the supervisor restarts us."""
 
 
+MAX_VERSION_RATE = 1_000.0  # weight versions per second no learner exceeds (an H100 makes ~100)
+VERSION_SLACK_S = 10.0
+
+
+class VersionGate:
+    """Which learner an actor follows, and which of its versions are plausible.
+
+    Versions are ordered within one learner incarnation (the id its weights
+    and status carry). The actor follows the first incarnation it hears, and
+    another only after the learner's liveliness token went and came back (a
+    restarted learner, perhaps resumed from an older checkpoint, is followed
+    at whatever version it has). Within the incarnation, a version may lead
+    the newest one seen by at most what a learner could reach since
+    (`MAX_VERSION_RATE` per second, `VERSION_SLACK_S` of slack): a stranger's
+    far-future version cannot pin the actor."""
+
+    def __init__(self, clock=time.monotonic):
+        self.clock = clock
+        self.learner: str | None = None
+        self.version, self.at = -1, 0.0   # newest plausible version seen, and when
+        self.relearn = False              # the next incarnation heard is followed
+
+    def check(self, learner: str, version: int) -> None:
+        """ProtocolError (reason "version") unless (learner, version) may be used."""
+        if self.learner is None or (self.relearn and learner != self.learner):
+            return
+        if learner != self.learner:
+            raise P.ProtocolError(f"learner {learner} is not the one followed ({self.learner})", reason="version")
+        limit = self.version + MAX_VERSION_RATE * (self.clock() - self.at + VERSION_SLACK_S)
+        if version > limit:
+            raise P.ProtocolError(f"version {version} is beyond what learner {learner} can have reached "
+                                  f"({int(limit)})", reason="version")
+
+    def seen(self, learner: str, version: int) -> None:
+        """A message of `learner` at `version` passed `check` and was used."""
+        if learner != self.learner:
+            self.learner, self.version, self.relearn = learner, -1, False
+        if version >= self.version:
+            self.version, self.at = version, self.clock()
+
+
 class Link:
     """The actor's view of the bus: newest weights, newest learner status,
     whether the learner is alive. Callbacks only store the newest decoded
-    message; the flight loop reads them between steps."""
+    message that passes the version gate; the flight loop reads them between
+    steps, and a copy that fails to load is dropped (`refuse`), so a refused
+    message changes nothing."""
 
     def __init__(self, session, keys: P.Keys, log):
         self.session, self.keys = session, keys
         self.lock = threading.Lock()
-        self.weights: P.Weights | None = None
+        self.gate = VersionGate()
+        self.weights: P.Weights | None = None   # the newest plausible copy, not yet known to load
+        self.applied: P.Weights | None = None   # the copy the actor flies with
         self.status: P.LearnerStatus | None = None
         self.status_serial = 0
         self.learner_alive = False
-        self.learner_returned = False  # a (re)started learner: accept its weights whatever their version
         self.rejected = P.Rejections(log)
         self._subs = [
             session.declare_subscriber(keys.weights, self._on_weights),
@@ -95,30 +139,68 @@ class Link:
             session.liveliness().declare_subscriber(keys.alive_learner, self._on_alive, history=True),
         ]
 
+    @property
+    def learner_returned(self) -> bool:
+        """A (re)started learner is awaited: its weights go whatever their version."""
+        return self.gate.relearn
+
     def _decode(self, sample, kind: str):
+        """The message, if it decodes and its learner and version pass the gate."""
         try:
-            return P.decode(sample.payload.to_bytes(), kind)
+            msg = P.decode(sample.payload.to_bytes(), kind)
+            with self.lock:
+                self.gate.check(msg.learner, msg.version)
+            return msg
         except P.ProtocolError as e:
             self.rejected.add(e)
             return None
 
     def _on_weights(self, sample) -> None:
         msg = self._decode(sample, "weights")
-        if msg is not None:
-            with self.lock:
-                if self.weights is None or msg.version > self.weights.version or self.learner_returned:
-                    self.weights, self.learner_returned = msg, False
+        if msg is None:
+            return
+        with self.lock:
+            newest = self.weights or self.applied
+            if (newest is None or msg.learner != newest.learner or msg.version > newest.version
+                    or self.gate.relearn):
+                self.weights = msg
 
     def _on_status(self, sample) -> None:
         msg = self._decode(sample, "learner_status")
-        if msg is not None:
-            with self.lock:
-                self.status, self.status_serial = msg, self.status_serial + 1
+        if msg is None:
+            return
+        with self.lock:
+            if self.applied is not None and msg.learner != self.applied.learner:
+                return  # a new learner's status waits for its weights
+            if msg.learner == self.gate.learner:  # only weights that loaded choose whom to follow
+                self.gate.seen(msg.learner, msg.version)
+            self.status, self.status_serial = msg, self.status_serial + 1
+
+    def take(self) -> P.Weights | None:
+        """The newest copy not yet applied (None: nothing new)."""
+        with self.lock:
+            w = self.weights
+            return None if w is None or w is self.applied else w
+
+    def applied_ok(self, w: P.Weights) -> None:
+        with self.lock:
+            self.gate.seen(w.learner, w.version)
+            self.applied = w
+            if self.weights is w:
+                self.weights = None
+
+    def refuse(self, w: P.Weights, error: Exception) -> None:
+        """A copy that did not load: dropped, the actor keeps what it has."""
+        self.rejected.add(P.ProtocolError(f"weights v{w.version}: {error}", reason="weights"))
+        with self.lock:
+            if self.weights is w:
+                self.weights = None
 
     def _on_alive(self, sample) -> None:
         alive = sample.kind == zenoh.SampleKind.PUT
         if alive and not self.learner_alive:
-            self.learner_returned = True  # it may have resumed from an older checkpoint
+            with self.lock:
+                self.gate.relearn = True  # it may have resumed from an older checkpoint
         self.learner_alive = alive
 
     def query_weights(self, timeout: float = 1.0) -> None:
@@ -162,8 +244,7 @@ class Actor:
         announced = False
         while not self.stop.is_set():
             self.link.query_weights(timeout=1.0)
-            if self.link.weights is not None:
-                self.apply_weights()
+            if self.apply_weights():
                 return True
             if not announced:
                 self.log(f"{self.spec.actor}: waiting for a learner of run {self.spec.run!r}")
@@ -172,23 +253,29 @@ class Actor:
             self.stop.wait(0.5)
         return False
 
-    def apply_weights(self) -> None:
-        w = self.link.weights
-        if w is None or w.version == self.version:
-            return
+    def apply_weights(self) -> bool:
+        """Fly with the newest copy the link holds, if it loads; True once the
+        actor has weights at all."""
+        w = self.link.take()
+        if w is None:
+            return self.agent is not None
         if self.agent is None:
-            self.cfg = TrainConfig.from_dict(json.loads(w.config))
-            self.config_json = w.config
-            self.agent = Agent.fresh(self.cfg, seed=self.spec.seed)
+            cfg = TrainConfig.from_dict(json.loads(w.config))
+            agent = Agent.fresh(cfg, seed=self.spec.seed)
         elif w.config != self.config_json:
             raise ConfigChanged(f"the learner of {self.spec.run!r} now trains another configuration")
+        else:
+            agent = self.agent
         try:
-            self.agent.load_weights(w.tensors)
+            agent.load_weights(w.tensors)
         except ValueError as e:
-            self.log(f"{self.spec.actor}: ignoring weights v{w.version}: {e}")
-            self.version = w.version  # do not retry the same broken copy
-            return
+            self.link.refuse(w, e)
+            return self.agent is not None
+        if self.agent is None:
+            self.agent, self.cfg, self.config_json = agent, cfg, w.config
+        self.link.applied_ok(w)
         self.version = w.version
+        return True
 
     # -- flight ----------------------------------------------------------------
 

@@ -14,6 +14,10 @@ from navctl.common.acting import Acting, AgentPolicy, Decision, Mode, to_u8
 from navctl.common.config import TrainConfig
 from navctl.common.networks import Master, SubPolicy
 
+# No trained navctl network holds a parameter beyond ~2 (the shipped models'
+# largest is 1.5 after 100k steps): weights beyond this are not a policy.
+MAX_ABS_WEIGHT = 1e3
+
 __all__ = ["Agent", "AgentPolicy", "Decision", "Mode", "to_u8"]
 
 
@@ -51,8 +55,9 @@ class Agent(Acting):
 
     def load_weights(self, blob: bytes) -> None:
         """Replace the acting networks' weights from `weights_blob` bytes; a blob
-        that does not parse, lacks or adds a tensor, has a wrong shape or a
-        non-finite value raises ValueError and changes nothing."""
+        that does not parse, lacks or adds a tensor, has a wrong shape, a
+        non-finite value or one beyond `MAX_ABS_WEIGHT` raises ValueError and
+        changes nothing."""
         try:
             tensors = load_tensors(blob)
         except (SafetensorError, ValueError, RuntimeError) as e:
@@ -67,6 +72,9 @@ class Agent(Acting):
                                  f"{tuple(wanted[key].shape)} {wanted[key].dtype}")
             if v.is_floating_point() and not torch.isfinite(v).all():
                 raise ValueError(f"weights: {key} has non-finite values")
+            if v.is_floating_point() and v.numel() and float(v.abs().max()) > MAX_ABS_WEIGHT:
+                raise ValueError(f"weights: {key} holds {float(v.abs().max()):.3g}, beyond any trained "
+                                 f"network's {MAX_ABS_WEIGHT:g}")
         with torch.no_grad():
             for key, v in tensors.items():
                 wanted[key].copy_(v)

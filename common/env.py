@@ -35,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from navctl.common.envconfig import EnvConfig
+from navctl.common.envconfig import STATE_HIGH, STATE_LOW, EnvConfig
 from navctl.common.scenes import Scene, build_scene
 from navctl.common.world import Camera, World
 
@@ -72,8 +72,7 @@ class UAVNavEnv(gym.Env):
 
         self.observation_space = spaces.Dict({
             "depth": spaces.Box(0.0, 1.0, (1, self.cfg.height, self.cfg.width), np.float32),
-            "state": spaces.Box(np.array([0.0, -1.0, -1.0], np.float32),
-                                np.array([1.0, 1.0, 1.0], np.float32), dtype=np.float32),
+            "state": spaces.Box(STATE_LOW, STATE_HIGH, dtype=np.float32),
         })
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self._episode_open = False

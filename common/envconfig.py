@@ -5,6 +5,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
+# the state [d / diagonal, yaw / pi, beta / pi]: its observation space
+STATE_LOW = np.array([0.0, -1.0, -1.0], np.float32)
+STATE_HIGH = np.array([1.0, 1.0, 1.0], np.float32)
+
 
 @dataclass(frozen=True)
 class EnvConfig:
@@ -32,6 +38,12 @@ class EnvConfig:
     max_range: float | None = None  # m; beyond reads as max range (1.0)
     depth_noise: float = 0.0        # std of multiplicative Gaussian noise
     depth_dropout: float = 0.0      # probability a pixel reads 0 (no return)
+
+    @property
+    def max_step_reward(self) -> float:
+        """The largest |reward| one step can give (Eq. 7): +-1 at an episode's
+        end, else the progress d_pre - d_cur, at most the distance flown."""
+        return max(1.0, self.speed * self.dt)
 
     def validate(self) -> None:
         if self.height < 8 or self.width < 8:

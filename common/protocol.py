@@ -8,9 +8,12 @@ safetensors bytes with a monotonically increasing version.
 
 `decode` is written for hostile input: a payload that is too large, not
 msgpack, of another schema version or kind, missing a field, of the wrong
-type, with non-finite floats or with inconsistent shapes raises
+type, with non-finite floats, integers beyond int64, values outside their
+meaning (a rate above 1, an unknown role) or with inconsistent shapes raises
 `ProtocolError` naming the problem, so a long-running process can count it,
-log it now and then, and go on.
+log it now and then, and go on. What a message may hold for one particular
+run (rewards, states, versions) is the receiver's to check on top
+(navctl.learner.contract for the learner, the version gate for actors).
 """
 
 from __future__ import annotations
@@ -30,22 +33,42 @@ ROOT = "navctl"
 MAX_MESSAGE_BYTES = 64 * 2 ** 20          # transitions, stats, status
 MAX_WEIGHTS_BYTES = 512 * 2 ** 20         # the paper preset's networks are ~10 MB
 MAX_FRAME_PIXELS = 1024 * 1024
+MAX_BATCH = 64                            # sub transitions in one experience message (actors send 32)
 NAME = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")  # run, actor and vehicle ids: no key-expression syntax
+SCENE = re.compile(r"^[A-Za-z0-9_\-./]{1,64}$")  # a scene's letter, name or gymnasium id
+INT64_MAX = 2 ** 63 - 1   # every integer on the wire fits an int64 (numpy, TensorBoard, JSON readers)
+MAX_REASONS = 32          # distinct rejection reasons a process keeps apart (the rest count as "other")
 
 
 class ProtocolError(ValueError):
-    """A message that must be rejected, with the reason in words."""
+    """A message that must be rejected, with the reason in words and a short
+    `reason` class ("malformed", "contract", "sequence", ...) it is counted by."""
+
+    def __init__(self, message: str, reason: str = "malformed"):
+        super().__init__(message)
+        self.reason = reason
+
+
+def saturate(n: int) -> int:
+    """A counter as it goes on the wire: never beyond int64, never below 0."""
+    return max(0, min(int(n), INT64_MAX))
 
 
 class Rejections:
-    """Rejected messages of a long-running process: counted, and logged at the
-    1st, 10th, 100th and every 1000th so a flood cannot flood the log too."""
+    """Rejected messages of a long-running process: counted in all and by
+    reason, and logged at the 1st, 10th, 100th and every 1000th so a flood
+    cannot flood the log too."""
 
     def __init__(self, log: Callable[[str], None]):
         self.count, self.log = 0, log
+        self.by_reason: dict[str, int] = {}
 
     def add(self, error: Exception) -> None:
         self.count += 1
+        reason = getattr(error, "reason", "malformed")
+        if reason not in self.by_reason and len(self.by_reason) >= MAX_REASONS:
+            reason = "other"
+        self.by_reason[reason] = self.by_reason.get(reason, 0) + 1
         if self.count in (1, 10, 100) or self.count % 1000 == 0:
             self.log(f"rejected {self.count} message(s); latest: {error}")
 
@@ -54,6 +77,12 @@ def check_name(kind: str, name: str) -> str:
     if not isinstance(name, str) or not NAME.match(name):
         raise ProtocolError(f"{kind} id {name!r} must be 1-64 letters, digits, '_' or '-'")
     return name
+
+
+def check_scene(kind: str, scene: str) -> str:
+    if not SCENE.match(scene):
+        raise ProtocolError(f"{kind}: scene {scene[:80]!r} must be 1-64 letters, digits or '_-./'")
+    return scene
 
 
 # ---------------------------------------------------------------------------
@@ -302,8 +331,11 @@ def unpack_array(obj: Any, name: str, dtype: str, shape: tuple[int | None, ...])
         if w is not None and d != w:
             want_shape = "(" + ", ".join("*" if x is None else str(x) for x in shape) + ")"
             raise ProtocolError(f"{name}: shape {tuple(dims)}, expected {want_shape}")
+    count = 1
+    for d in dims:  # Python integers: a product that overflows int64 must not wrap into a plausible size
+        count *= d
     data = obj["data"]
-    if not isinstance(data, bytes) or len(data) != int(np.prod(dims, dtype=np.int64)) * want.itemsize:
+    if not isinstance(data, bytes) or len(data) != count * want.itemsize:
         raise ProtocolError(f"{name}: {len(data) if isinstance(data, bytes) else type(data).__name__} "
                             f"bytes of data do not fill shape {tuple(dims)} of {want.str}")
     arr = np.frombuffer(data, dtype=want).reshape(dims)
@@ -363,8 +395,10 @@ _EXPERIENCE_ARRAYS: dict[str, tuple[str, tuple]] = {
 @dataclass
 class Weights:
     """The acting networks. `config` (TrainConfig JSON) lets an actor that
-    knows nothing but the run name build matching networks."""
+    knows nothing but the run name build matching networks. `learner` is the
+    publishing process's incarnation: versions are ordered within one."""
 
+    learner: str
     version: int
     algo: str
     config: str
@@ -397,6 +431,7 @@ class ActorStats:
 @dataclass
 class LearnerStatus:
     run: str
+    learner: str        # the learner process's incarnation (as in its weights)
     algo: str
     version: int
     updates: int
@@ -410,6 +445,7 @@ class LearnerStatus:
     policy_lag: float
     epsilon: float      # the master's exploration rate actors should use now
     insert_credit: int  # transitions the learner takes before it must update (flow control)
+    rejects: dict       # reason -> messages refused (the classes of `rejected`)
 
     kind = "learner_status"
 
@@ -581,6 +617,8 @@ def _typed(value: Any, name: str, typ: type, lo: float | None = None) -> Any:
         value, ok = float(value), True
     if not ok:
         raise ProtocolError(f"{name}: expected {typ.__name__}, got {type(value).__name__}")
+    if typ is int and value > INT64_MAX:
+        raise ProtocolError(f"{name}: {value} does not fit an int64")
     if typ is float and not np.isfinite(value):
         raise ProtocolError(f"{name}: non-finite value")
     if lo is not None and value < lo:
@@ -624,7 +662,7 @@ def decode(payload: bytes | bytearray | memoryview, kind: str) -> Any:
             values[f.name] = _counts(value, f.name)
         else:
             values[f.name] = _typed(value, f.name, {"bytes": bytes, "bool": bool}.get(f.type, str))
-    for name in ("actor", "incarnation", "vehicle", "pilot"):
+    for name in ("actor", "incarnation", "vehicle", "pilot", "learner"):
         if name in values:
             check_name(name, values[name])
     msg = cls(**values)
@@ -680,6 +718,30 @@ def _check_control(m: Control) -> None:
         raise ProtocolError(f"control: unknown action {m.action!r} (known: {', '.join(CONTROL_ACTIONS)})")
 
 
+def _fraction(kind: str, m: Any, *names: str) -> None:
+    for name in names:
+        if not 0.0 <= getattr(m, name) <= 1.0:
+            raise ProtocolError(f"{kind}: {name} {getattr(m, name)} is not a fraction in [0, 1]")
+
+
+def _check_stats(m: ActorStats) -> None:
+    if m.role not in ("train", "eval"):
+        raise ProtocolError(f"stats: role {m.role!r} is neither 'train' nor 'eval'")
+    check_scene("stats", m.env)
+
+
+def _check_status(m: LearnerStatus) -> None:
+    _fraction("learner_status", m, "epsilon", "replay_fill")
+    check_name("run", m.run)
+
+
+def _check_eval(m: EvalReport) -> None:
+    check_scene("eval", m.env)
+    _fraction("eval", m, "success_rate", "collision_rate", "timeout_rate")
+    if m.episodes < 1:
+        raise ProtocolError("eval: a report of no episodes")
+
+
 def _check_weights(m: Weights) -> None:
     """Tensors that lie inside their blob, and a config this navctl can build
     networks from (a learner of another navctl version may send keys this one
@@ -718,4 +780,5 @@ def _check_safetensors(data: bytes) -> None:
 
 _CHECKS: dict[str, Callable[[Any], None]] = {
     "experience": _check_experience, "weights": _check_weights, "observation": _check_observation,
-    "command": _check_command, "control": _check_control}
+    "command": _check_command, "control": _check_control, "stats": _check_stats, "learner_status": _check_status,
+    "eval": _check_eval}

@@ -2,7 +2,12 @@
 replay and the counters, with checkpoint save/load. The serial loop and the
 distributed learner both drive this object; in the distributed learner one
 thread inserts while another updates, so replay access goes through `lock`
-(held for inserting and sampling, not for the gradient step)."""
+(held for inserting and sampling, not for the gradient step).
+
+An update whose loss or gradient is not finite or explodes is skipped
+(`updates.BadUpdate`) and counted in `skipped`; `MAX_BAD_STREAK` of them in
+a row raise `TrainingDiverged`, and weights that are not finite are never
+checkpointed (nor published: the learner asks `finite()` first)."""
 
 from __future__ import annotations
 
@@ -18,7 +23,13 @@ from navctl.common.agent import Agent
 from navctl.common.config import TrainConfig
 from navctl.common import checkpoint
 from navctl.learner.replay import REPLAY_FILE, Replay
-from navctl.learner.updates import MasterLearner, SubLearner
+from navctl.learner.updates import BadUpdate, MasterLearner, SubLearner
+
+MAX_BAD_STREAK = 100  # skipped updates in a row that end training
+
+
+class TrainingDiverged(RuntimeError):
+    """Training cannot go on: updates keep failing, or the weights are not finite."""
 
 
 @dataclass
@@ -42,6 +53,8 @@ class HTARADrQ:
         self.gen = torch.Generator(device="cpu").manual_seed(seed)
         self.counters = Counters(sub_updates=[0] * cfg.effective_m)
         self.lock = threading.Lock()
+        self.skipped = 0        # updates skipped (BadUpdate) in this process
+        self.bad_streak = 0
 
     def make_agent(self, seed: int) -> Agent:
         """An agent acting with this learner's own networks (serial training)."""
@@ -61,10 +74,32 @@ class HTARADrQ:
             if not self.replay.ready(ring, self.cfg.batch_size):
                 return None
             batch = self.replay.sample(ring, self.cfg.batch_size, self.rng, self.device)
-        out = self.subs[k].update(batch, self.gen)
-        self.counters.sub_updates[k] += 1
-        self.counters.version += 1
+        out = self._guarded(lambda: self.subs[k].update(batch, self.gen), f"sub-policy {k}")
+        if out is not None:
+            self.counters.sub_updates[k] += 1
+            self.counters.version += 1
         return out
+
+    def _guarded(self, update, what: str) -> dict[str, float] | None:
+        """Run one update; a BadUpdate is counted and yields None."""
+        try:
+            out = update()
+        except BadUpdate as e:
+            self.skipped += 1
+            self.bad_streak += 1
+            if self.bad_streak >= MAX_BAD_STREAK:
+                raise TrainingDiverged(
+                    f"{self.bad_streak} updates in a row skipped (latest: {what}, {e}): the replay holds data "
+                    "these networks cannot learn from; the last checkpoint holds the last good weights") from None
+            return None
+        self.bad_streak = 0
+        return out
+
+    def finite(self) -> bool:
+        """Every parameter of every network is finite."""
+        modules, _ = self._named()
+        return all(bool(torch.isfinite(t).all()) for m in modules.values() for t in m.state_dict().values()
+                   if t.is_floating_point())
 
     def update_master(self, times: int) -> dict[str, float] | None:
         if self.master is None or not self.replay.ready(self.replay.master, self.cfg.batch_size):
@@ -73,9 +108,11 @@ class HTARADrQ:
         for _ in range(times):
             with self.lock:
                 batch = self.replay.sample(self.replay.master, self.cfg.batch_size, self.rng, self.device)
-            out = self.master.update(batch, self.gen)
-            self.counters.master_updates += 1
-        return out
+            done = self._guarded(lambda: self.master.update(batch, self.gen), "master")
+            if done is not None:
+                out = done
+                self.counters.master_updates += 1
+        return out or None
 
     # -- checkpoints -------------------------------------------------------------
 
@@ -93,6 +130,8 @@ class HTARADrQ:
         return modules, optims
 
     def save(self, run: Path, extra: dict[str, Any]) -> Path:
+        if not self.finite():
+            raise TrainingDiverged("the weights are not finite: not checkpointed (the last checkpoint stays)")
         modules, optims = self._named()
         state = {"counters": asdict(self.counters), "epsilon": self.epsilon(),
                  "rng": self.rng.bit_generator.state, "torch_gen": self.gen.get_state().tolist(),

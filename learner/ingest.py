@@ -12,26 +12,66 @@ for everything it does not insert:
 - orphaned: a transition whose observations are unknown (their batch was lost
   or dropped); an observation whose predecessor is unknown starts a fresh
   window instead (counted in `broken_windows`).
-A batch of the wrong frame size is refused whole (ValueError): it comes from
-a misconfigured actor, not from the network.
+A batch that breaks the run's contract (navctl.learner.contract: batch size,
+frame size, rewards, states, indices, a version from the future) is refused
+whole, and so is one whose sequence number leaps more than `SEQ_WINDOW`
+batches ahead (an honest stream cannot: an actor sends only while the
+learner hears it); both raise ProtocolError and change nothing.
+
+Memory is bounded whatever peers send: each actor's id map is a fixed ring
+of `ID_MEMORY` slots, and at most `MAX_ACTORS` actors are tracked; when the
+table is full, an actor not heard for `AGE_OUT_S` makes room for a new one,
+and without such a one the newcomer is refused (reason "quota").
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
+from typing import Callable
 
-from navctl.common.protocol import Experience
+import numpy as np
+
+from navctl.common.protocol import Experience, ProtocolError
+from navctl.learner.contract import Contract
 from navctl.learner.replay import Replay
 
-ID_MEMORY = 4096  # observation ids remembered per actor (windows and segments reach back < N + T)
+ID_MEMORY = 4096   # observation ids remembered per actor (windows and segments reach back < N + T)
+SEQ_WINDOW = 256   # batches an incarnation's sequence may skip at once
+MAX_ACTORS = 512   # actors tracked at once (64 KB each)
+AGE_OUT_S = 60.0   # an actor not heard for this long may be forgotten
+
+
+class IdRing:
+    """Actor observation id -> replay index for the newest `ID_MEMORY` ids
+    (an incarnation numbers its observations 0, 1, 2, ...): fixed memory."""
+
+    def __init__(self) -> None:
+        self.oid = np.full(ID_MEMORY, -1, np.int64)
+        self.index = np.zeros(ID_MEMORY, np.int64)
+
+    def get(self, oid: int) -> int | None:
+        j = oid % ID_MEMORY
+        return int(self.index[j]) if self.oid[j] == oid else None
+
+    def __contains__(self, oid: int) -> bool:
+        return bool(self.oid[oid % ID_MEMORY] == oid)
+
+    def __setitem__(self, oid: int, index: int) -> None:
+        j = oid % ID_MEMORY
+        self.oid[j], self.index[j] = oid, index
+
+    def __getitem__(self, oid: int) -> int:
+        return int(self.index[oid % ID_MEMORY])
 
 
 @dataclass
 class ActorTrack:
     incarnation: str
     next_seq: int = 0
-    ids: dict[int, int] = field(default_factory=dict)  # actor obs id -> replay index
-    newest: int = -1
+    ids: IdRing = field(default_factory=IdRing)
+    heard: float = 0.0      # monotonic time of the last batch
+    refused: int = 0        # batches of this actor refused (contract, sequence)
 
 
 @dataclass
@@ -48,25 +88,50 @@ class IngestCounts:
 
 
 class Ingest:
-    def __init__(self, replay: Replay, n_sub_policies: int, max_policy_lag: int | None = None):
-        self.replay = replay
-        self.m = n_sub_policies
+    def __init__(self, replay: Replay, contract: Contract, max_policy_lag: int | None = None,
+                 clock: Callable[[], float] = time.monotonic):
+        self.replay, self.contract = replay, contract
+        self.m = contract.n_sub
         self.max_policy_lag = max_policy_lag
+        self.clock = clock
         self.actors: dict[str, ActorTrack] = {}
         self.counts = IngestCounts()
-        self.per_sub = [0] * n_sub_policies  # sub transitions inserted into each ring
+        self.per_sub = [0] * contract.n_sub  # sub transitions inserted into each ring
+
+    def _track(self, msg: Experience) -> ActorTrack:
+        """This actor's track; a new incarnation (a restarted process) starts
+        one: its sequence counts from its first batch here (a learner that
+        restarts meets actors mid-stream, and cannot know what came before)."""
+        track = self.actors.get(msg.actor)
+        if track is not None and track.incarnation == msg.incarnation:
+            if msg.seq > track.next_seq + SEQ_WINDOW:
+                track.refused += 1
+                raise ProtocolError(f"experience: {msg.actor} jumps from batch {track.next_seq} to {msg.seq}",
+                                    reason="sequence")
+            return track
+        if track is None and len(self.actors) >= MAX_ACTORS:
+            now = self.clock()
+            oldest = min(self.actors, key=lambda a: self.actors[a].heard)
+            if now - self.actors[oldest].heard < AGE_OUT_S:
+                raise ProtocolError(f"experience: {MAX_ACTORS} actors heard in the last {AGE_OUT_S:g} s, "
+                                    f"no room for {msg.actor}", reason="quota")
+            del self.actors[oldest]
+        refused = track.refused if track is not None else 0
+        track = self.actors[msg.actor] = ActorTrack(msg.incarnation, next_seq=msg.seq, refused=refused)
+        return track
 
     def insert(self, msg: Experience, learner_version: int) -> int:
-        """Insert one batch; returns the sub transitions it added."""
-        h, w = self.replay.store.frames.shape[1:]
-        if len(msg.frames) and msg.frames.shape[1:] != (h, w):
-            raise ValueError(f"actor {msg.actor} sends {msg.frames.shape[1]}x{msg.frames.shape[2]} frames, "
-                             f"the learner stores {h}x{w}")
-        track = self.actors.get(msg.actor)
-        if track is None or track.incarnation != msg.incarnation:
-            # first sight of this process: its sequence starts here (a learner that
-            # restarts meets actors mid-stream, and cannot know what came before)
-            track = self.actors[msg.actor] = ActorTrack(msg.incarnation, next_seq=msg.seq)
+        """Insert one batch; returns the sub transitions it added. A refused
+        batch raises ProtocolError and leaves every count but its actor's
+        `refused` as it was."""
+        try:
+            self.contract.check(msg, learner_version)
+        except ProtocolError:
+            if msg.actor in self.actors:
+                self.actors[msg.actor].refused += 1
+            raise
+        track = self._track(msg)
+        track.heard = self.clock()
         c = self.counts
         if msg.seq < track.next_seq:
             c.duplicate += 1
@@ -77,17 +142,18 @@ class Ingest:
             c.stale += 1
             return 0
         c.batches += 1
+        ids = track.ids
         for oid, prev, frame, state in zip(msg.obs_ids.tolist(), msg.prev_ids.tolist(), msg.frames, msg.states):
-            if prev != -1 and prev not in track.ids:
+            before = ids.get(prev) if prev != -1 else None
+            if prev != -1 and before is None:
                 c.broken_windows += 1
-            track.ids[oid] = self.replay.add_obs(frame, state, track.ids.get(prev))
-            track.newest = max(track.newest, oid)
+            ids[oid] = self.replay.add_obs(frame, state, before)
         added = 0
         for o, n, k, a, r, te, tr in zip(msg.sub_obs.tolist(), msg.sub_next.tolist(), msg.sub_policy.tolist(),
                                          msg.action, msg.reward.tolist(), msg.terminated.tolist(),
                                          msg.truncated.tolist()):
-            if o in track.ids and n in track.ids and k < self.m:
-                self.replay.add_sub(k, track.ids[o], a, r, track.ids[n], te, tr)
+            if o in ids and n in ids:
+                self.replay.add_sub(k, ids[o], a, r, ids[n], te, tr)
                 self.per_sub[k] += 1
                 c.episode_ends += te or tr
                 added += 1
@@ -98,14 +164,12 @@ class Ingest:
                                              msg.choice.tolist(), msg.master_reward.tolist(),
                                              msg.master_terminated.tolist(), msg.master_truncated.tolist(),
                                              msg.master_steps.tolist()):
-                if o in track.ids and n in track.ids and k < self.m:
-                    self.replay.add_master(track.ids[o], k, r, track.ids[n], te, tr, s)
+                if o in ids and n in ids:
+                    self.replay.add_master(ids[o], k, r, ids[n], te, tr, s)
                     c.master_transitions += 1
                 else:
                     c.orphaned += 1
         c.transitions += added
-        if len(track.ids) > 2 * ID_MEMORY:  # forget ids no window or segment can reach any more
-            track.ids = {i: j for i, j in track.ids.items() if i > track.newest - ID_MEMORY}
         return added
 
 

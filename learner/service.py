@@ -2,18 +2,25 @@
 
 Threads, and why each exists:
 - Zenoh callbacks (Zenoh's own threads) only decode and enqueue: a slow
-  callback would stall the session's receive path (REFERENCES). Rejected
-  messages are counted and logged now and then; nothing malformed reaches
-  the replay.
+  callback would stall the session's receive path. Rejected messages are
+  counted by reason and logged now and then; nothing malformed reaches the
+  replay. The inbox is bounded in bytes and per actor (`inbox_bytes`,
+  `per_actor_batches`): a peer that floods it is refused ("quota"), not
+  queued. Evaluation reports count only from actors that said they evaluate
+  (their stats) and only for steps the learner has reached.
 - The inserter moves batches from the queue into the master/sub replay
-  (navctl.learner.ingest: sequence gaps, duplicates, stale policy versions),
-  waiting while inserts are ahead of the samples-per-insert limiter.
+  (navctl.learner.ingest: the run's contract, sequence gaps, duplicates,
+  stale policy versions), waiting while inserts are ahead of the
+  samples-per-insert limiter. Whatever one batch holds, the inserter counts
+  its refusal and goes on.
 - The trainer runs the HTARADrQ updates of navctl.learner.core: one update of
   the sub-policy furthest behind its share of the inserted transitions
   (serial Algorithm 1 updates the one that acted, which comes to the same
   proportion), 30 master updates per finished episode, and it publishes
   weights every `publish_every` updates. Checkpoints are written by this
   thread too, between two updates, so they never hold a torn optimiser step.
+  Updates with a non-finite loss are skipped (navctl.learner.core); weights
+  that are not finite are neither published nor checkpointed.
 - The main thread publishes `LearnerStatus` every second (it carries the
   actors' flow control: `insert_credit`, and the master's epsilon), writes
   progress and metrics, asks for checkpoints, and handles the stop.
@@ -28,6 +35,7 @@ import json
 import queue
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -38,8 +46,9 @@ from navctl.common import checkpoint
 from navctl.common import protocol as P
 from navctl.common.baselines import EvalResult
 from navctl.common.config import TrainConfig
-from navctl.learner.core import HTARADrQ
-from navctl.learner.ingest import Ingest, RateLimiter
+from navctl.learner.contract import Contract
+from navctl.learner.core import HTARADrQ, TrainingDiverged
+from navctl.learner.ingest import MAX_ACTORS, Ingest, RateLimiter
 from navctl.learner.metrics import Metrics, RecentRate, evaluated_boundaries
 
 FREE_CREDIT = 1_000_000  # what "no limit" looks like to an actor
@@ -62,6 +71,8 @@ class LearnerOptions:
     final_eval_wait_s: float = 300.0    # at the budget's end, wait this long for the evaluators' last reports
     expect_evaluator: bool = False      # one per scene, awaited even if not seen yet (local actors)
     queue_batches: int = 2_048
+    inbox_bytes: int = 256 * 2 ** 20    # experience waiting for the inserter, all actors together
+    per_actor_batches: int = 256        # of it from one actor id (its credit keeps an honest one far below)
     slack: int = 500                    # transitions inserts may run ahead of updates (and back)
     device: str = "cpu"
 
@@ -87,7 +98,8 @@ class Learner:
                                                       "run": opts.run, "mode": "distributed"}))
         log(self.algo.replay.describe())
         self.keys = P.Keys(opts.run)
-        self.ingest = Ingest(self.algo.replay, cfg.effective_m, opts.max_policy_lag)
+        self.incarnation = uuid.uuid4().hex[:12]  # orders this process's weight versions for the actors
+        self.ingest = Ingest(self.algo.replay, Contract.of(cfg, P.MAX_BATCH), opts.max_policy_lag)
         # The limiter counts from this process's start. A learner resumed with
         # its replay updates at once; one whose checkpoint had none (older
         # navctl) refills `seed_steps` transitions (with the policy) first, as a
@@ -97,8 +109,10 @@ class Learner:
                                    min_inserts=refill, slack=opts.slack)
         c = self.algo.counters
         self.start_sub, self.start_steps = np.array(c.sub_updates), c.env_steps
-        self.inbox: queue.Queue[P.Experience] = queue.Queue(opts.queue_batches)
+        self.inbox: queue.Queue[tuple[P.Experience, int]] = queue.Queue(opts.queue_batches)  # (batch, bytes)
         self.queued_transitions = 0       # in the inbox, not yet inserted (callback and inserter change it)
+        self.queued_bytes = 0
+        self.queued_by_actor: dict[str, int] = {}  # batches in the inbox per actor id
         self.queued_lock = threading.Lock()
         self.learning_episode_ends = 0  # episode ends after the seed phase (written by the inserter only)
         self.overflow = 0
@@ -121,16 +135,23 @@ class Learner:
 
     def _on_experience(self, sample) -> None:
         try:
-            msg = P.decode(sample.payload.to_bytes(), "experience")
+            payload = sample.payload.to_bytes()
+            msg = P.decode(payload, "experience")
             if P.actor_of(sample.key_expr) != msg.actor:
                 raise P.ProtocolError(f"experience of {msg.actor!r} published under {sample.key_expr}")
+            with self.queued_lock:
+                if self.queued_by_actor.get(msg.actor, 0) >= self.opts.per_actor_batches:
+                    raise P.ProtocolError(f"experience: {msg.actor} has {self.opts.per_actor_batches} batches "
+                                          "waiting already", reason="quota")
+                if self.queued_bytes + len(payload) > self.opts.inbox_bytes:
+                    raise P.ProtocolError(f"experience: the inbox holds {self.queued_bytes >> 20} MB already",
+                                          reason="quota")
+                self.inbox.put_nowait((msg, len(payload)))
+                self.queued_transitions += len(msg.sub_obs)
+                self.queued_bytes += len(payload)
+                self.queued_by_actor[msg.actor] = self.queued_by_actor.get(msg.actor, 0) + 1
         except P.ProtocolError as e:
             self.rejections.add(e)
-            return
-        try:
-            self.inbox.put_nowait(msg)
-            with self.queued_lock:
-                self.queued_transitions += len(msg.sub_obs)
         except queue.Full:  # actors outran the credit they were given: last resort, counted
             self.overflow += 1
 
@@ -140,11 +161,24 @@ class Learner:
         except P.ProtocolError as e:
             self.rejections.add(e)
             return
-        self.actor_stats[msg.actor] = msg
+        stats = self.actor_stats
+        stats.pop(msg.actor, None)  # newest last, so the oldest is the first to go when the table is full
+        while len(stats) >= MAX_ACTORS:
+            del stats[next(iter(stats))]
+        stats[msg.actor] = msg
 
     def _on_eval(self, sample) -> None:
         try:
-            self.evals.put(P.decode(sample.payload.to_bytes(), "eval"))
+            r = P.decode(sample.payload.to_bytes(), "eval")
+            sender = self.actor_stats.get(r.actor)
+            if sender is None or sender.role != "eval" or sender.env != r.env:
+                raise P.ProtocolError(f"eval: {r.actor} has not said it evaluates {r.env}", reason="eval")
+            if self.scenes and r.env not in self.scenes:
+                raise P.ProtocolError(f"eval: scene {r.env!r} is not one of this run's", reason="eval")
+            if r.step > self.algo.counters.env_steps or r.version > self.algo.counters.version:
+                raise P.ProtocolError(f"eval: step {r.step} / v{r.version} is ahead of this learner",
+                                      reason="eval")
+            self.evals.put(r)
         except P.ProtocolError as e:
             self.rejections.add(e)
 
@@ -158,21 +192,28 @@ class Learner:
         c, algo = self.algo.counters, self.algo
         while not self.stop.is_set():
             try:
-                msg = self.inbox.get(timeout=0.1)
+                msg, nbytes = self.inbox.get(timeout=0.1)
             except queue.Empty:
                 continue
             while not self.limiter.may_insert(*self._since_start()) and not self.stop.is_set():
                 time.sleep(0.002)
             with algo.lock:
+                ends = self.ingest.counts.episode_ends
                 try:
-                    ends = self.ingest.counts.episode_ends
                     added = self.ingest.insert(msg, c.version)
-                    ends = self.ingest.counts.episode_ends - ends
-                except ValueError as e:  # a misconfigured actor (frame size): refused whole
-                    self.rejections.add(P.ProtocolError(str(e)))
-                    ends = added = 0
+                except P.ProtocolError as e:  # refused whole: the run's contract, a sequence leap, no room
+                    self.rejections.add(e)
+                    added = 0
+                except Exception as e:  # noqa: BLE001 - whatever one batch holds, the learner goes on
+                    self.rejections.add(P.ProtocolError(f"experience: {type(e).__name__}: {e}", "internal"))
+                    added = 0
+                ends = self.ingest.counts.episode_ends - ends
             with self.queued_lock:
                 self.queued_transitions -= len(msg.sub_obs)
+                self.queued_bytes -= nbytes
+                left = self.queued_by_actor.pop(msg.actor) - 1
+                if left:
+                    self.queued_by_actor[msg.actor] = left
             c.episodes += ends
             if c.env_steps >= self.cfg.seed_steps:
                 self.learning_episode_ends += ends  # Algorithm 1: 30 master updates each
@@ -206,8 +247,10 @@ class Learner:
 
     def publish_weights(self) -> None:
         c = self.algo.counters
+        if not self.algo.finite():
+            raise TrainingDiverged(f"the weights at v{c.version} are not finite: not published")
         agent = self.algo.make_agent(0)
-        self.weights_msg = P.encode(P.Weights(version=c.version, algo=self.cfg.algo.name,
+        self.weights_msg = P.encode(P.Weights(learner=self.incarnation, version=c.version, algo=self.cfg.algo.name,
                                               config=self.config_json, tensors=agent.weights_blob()))
         self.weights_pub.put(self.weights_msg)
 
@@ -242,12 +285,15 @@ class Learner:
         else:
             credit -= self.queued_transitions
         rings = self.algo.replay.sub
+        n = P.saturate
         return P.LearnerStatus(
-            run=self.opts.run, algo=self.cfg.algo.name, version=c.version, updates=updates,
-            env_steps=c.env_steps, replay_fill=sum(len(r) for r in rings) / sum(r.capacity for r in rings),
-            updates_per_s=updates_per_s, ingest_per_s=ingest_per_s, lost_batches=ing.lost + self.overflow,
-            stale_dropped=ing.stale, rejected=self.rejections.count, policy_lag=self.lag_ema,
-            epsilon=self.algo.epsilon(), insert_credit=max(0, credit))
+            run=self.opts.run, learner=self.incarnation, algo=self.cfg.algo.name, version=n(c.version),
+            updates=n(updates), env_steps=n(c.env_steps),
+            replay_fill=sum(len(r) for r in rings) / sum(r.capacity for r in rings),
+            updates_per_s=updates_per_s, ingest_per_s=ingest_per_s, lost_batches=n(ing.lost + self.overflow),
+            stale_dropped=n(ing.stale), rejected=n(self.rejections.count), policy_lag=self.lag_ema,
+            epsilon=self.algo.epsilon(), insert_credit=n(credit),
+            rejects={k: n(v) for k, v in self.rejections.by_reason.items()})
 
     def _progress(self, st: P.LearnerStatus, steps_per_s: float, metrics: Metrics,
                   last: dict[str, tuple[int, int]]) -> None:
@@ -260,6 +306,8 @@ class Learner:
             e0, w0 = last.get(s.incarnation, (0, 0))
             eps, wins = eps + s.episodes - e0, wins + s.successes - w0
             last[s.incarnation] = (s.episodes, s.successes)
+        for gone in set(last) - {s.incarnation for s in self.actor_stats.values()}:
+            del last[gone]
         success = wins / eps if eps else float("nan")
         ing = self.ingest.counts
         metrics.write("train", st.env_steps, {
@@ -267,7 +315,8 @@ class Learner:
             "env_steps_per_s": steps_per_s, "replay_fill": st.replay_fill, "lost_batches": st.lost_batches,
             "stale_dropped": st.stale_dropped, "rejected": st.rejected, "policy_lag": st.policy_lag,
             "epsilon": st.epsilon, "episodes": self.algo.counters.episodes, "actors": len(self.actor_stats),
-            "duplicates": ing.duplicate, "orphaned": ing.orphaned,
+            "duplicates": ing.duplicate, "orphaned": ing.orphaned, "skipped_updates": self.algo.skipped,
+            **{f"rejected_{k}": v for k, v in st.rejects.items()},
             **({"success_recent": success} if eps else {})})
         left = self.cfg.total_steps - st.env_steps
         eta = left / steps_per_s / 60 if steps_per_s > 0 else float("inf")
@@ -325,17 +374,7 @@ class Learner:
                 t_last, u_last, s_last = now, updates, c.env_steps
                 status_pub.put(P.encode(st))
                 while not self.evals.empty():
-                    r = self.evals.get()
-                    last_eval[r.env] = max(last_eval.get(r.env, -1), r.step)
-                    boundary = r.step // self.cfg.eval_every
-                    if boundary <= self.evaluated.get(r.env, -1):
-                        self.log(f"eval @ {r.step} on {r.env}: a repeat of the one logged at this "
-                                 f"{self.cfg.eval_every}-step boundary before the resume, not logged")
-                        continue
-                    self.evaluated[r.env] = boundary
-                    crash = None if r.mean_collision_steps < 0 else r.mean_collision_steps
-                    metrics.eval(r.step, EvalResult(r.episodes, r.success_rate, r.collision_rate, r.timeout_rate,
-                                                    crash, r.mean_return, r.mean_steps, []), env=r.env)
+                    self._log_eval(self.evals.get(), metrics, last_eval)
                 if now - t_log >= opts.log_every_s:
                     self._progress(st, rate.add(now, c.env_steps), metrics, seen)
                     t_log = now
@@ -358,6 +397,22 @@ class Learner:
         if self.error is not None:
             raise self.error
         return self.algo
+
+    def _log_eval(self, r: P.EvalReport, metrics: Metrics, last_eval: dict[str, int]) -> None:
+        """One evaluator's report on the run's curve (once per eval boundary)."""
+        last_eval[r.env] = max(last_eval.get(r.env, -1), r.step)
+        boundary = r.step // self.cfg.eval_every
+        if boundary <= self.evaluated.get(r.env, -1):
+            self.log(f"eval @ {r.step} on {r.env}: a repeat of the one logged at this "
+                     f"{self.cfg.eval_every}-step boundary before the resume, not logged")
+            return
+        self.evaluated[r.env] = boundary
+        crash = None if r.mean_collision_steps < 0 else r.mean_collision_steps
+        try:
+            metrics.eval(r.step, EvalResult(r.episodes, r.success_rate, r.collision_rate, r.timeout_rate,
+                                            crash, r.mean_return, r.mean_steps, []), env=r.env)
+        except Exception as e:  # noqa: BLE001 - a report the writers choke on is counted, not fatal
+            self.rejections.add(P.ProtocolError(f"eval: {type(e).__name__}: {e}", "internal"))
 
     def _guard(self, fn: Callable[[], None]) -> Callable[[], None]:
         """A worker thread that fails stops the learner instead of dying silently."""

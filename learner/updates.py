@@ -10,6 +10,12 @@ trunk features. For each estimate k,
 V_k(s') = min(Q1, Q2)_k(s', a') - alpha * log pi(a'|s') with one a' ~ pi(s')
 shared by all k, and Q_target = r + gamma * (1 - terminated) * mean_k V_k(s').
 A time-limit truncation is not terminal: it bootstraps like any other step.
+
+Every gradient step goes through `checked_step`: a loss or gradient norm that
+is not finite or beyond `MAX_LOSS` / `MAX_GRAD_NORM` (honest rewards keep
+Q-values within 1 / (1 - gamma)) raises `BadUpdate` before the optimiser
+touches a parameter, so one poisoned batch costs one skipped update, never
+NaN weights.
 """
 
 from __future__ import annotations
@@ -25,6 +31,32 @@ from navctl.common.config import TrainConfig
 from navctl.common.networks import Master, SubPolicy, encoder_input
 from navctl.learner.augment import random_shift
 from navctl.learner.replay import Batch
+
+
+MAX_LOSS = 1e8
+MAX_GRAD_NORM = 1e8
+
+
+class BadUpdate(Exception):
+    """An update skipped because its loss or gradient was non-finite or exploding."""
+
+
+def checked_step(opt: torch.optim.Optimizer, loss: torch.Tensor, what: str) -> float:
+    """loss.backward() and opt.step(), unless the loss or the gradients' norm
+    is not finite or too large: then the gradients are dropped, BadUpdate
+    raised, and the parameters are as they were. Returns the loss."""
+    value = loss.detach().item()
+    if not abs(value) <= MAX_LOSS:  # also catches NaN
+        raise BadUpdate(f"{what} loss {value:.3g}")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    grads = [p.grad for group in opt.param_groups for p in group["params"] if p.grad is not None]
+    norm = float(torch.nn.utils.get_total_norm(grads)) if grads else 0.0
+    if not norm <= MAX_GRAD_NORM:
+        opt.zero_grad(set_to_none=True)
+        raise BadUpdate(f"{what} gradient norm {norm:.3g}")
+    opt.step()
+    return value
 
 
 def polyak(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
@@ -105,11 +137,8 @@ class SubLearner:
             q1, q2 = self.policy.critic.q(feats, batch.action)
             critic_loss = critic_loss + F.mse_loss(q1, q_target) + F.mse_loss(q2, q_target)
             query_feats.append(feats)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
+        out = {"critic_loss": checked_step(self.critic_opt, critic_loss, "critic"), "q": q1.mean().item()}
         self.updates += 1
-        out = {"critic_loss": critic_loss.item(), "q": q1.mean().item()}
 
         if self.updates % cfg.actor_every == 0:
             out.update(self._update_actor(query_feats[0].detach()))
@@ -125,16 +154,14 @@ class SubLearner:
         a, log_pi = self.policy.actor.sample(feats)
         q1, q2 = self.policy.critic.q(feats, a)
         actor_loss = (self.alpha * log_pi - torch.min(q1, q2)).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
-        self.critic_opt.zero_grad(set_to_none=True)  # the actor loss's grads on Q heads are dropped
-        out = {"actor_loss": actor_loss.item(), "entropy": -log_pi.mean().item()}
+        try:
+            out = {"actor_loss": checked_step(self.actor_opt, actor_loss, "actor"),
+                   "entropy": -log_pi.mean().item()}
+        finally:
+            self.critic_opt.zero_grad(set_to_none=True)  # the actor loss's grads on Q heads are dropped
         if self.alpha_opt is not None:
             alpha_loss = -(self.log_alpha * (log_pi.detach() + self.target_entropy)).mean()
-            self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
-            self.alpha_opt.step()
+            checked_step(self.alpha_opt, alpha_loss, "temperature")
         out["alpha"] = float(self.alpha)
         return out
 
@@ -175,14 +202,11 @@ class MasterLearner:
             next_frames = random_shift(next_frames, self.cfg.aug_pad, gen)
         y = self.td_target(batch, next_frames)
         q = self.net(frames, batch.state).gather(1, batch.action.view(-1, 1))
-        loss = 0.5 * F.mse_loss(q, y)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
+        loss = checked_step(self.opt, 0.5 * F.mse_loss(q, y), "master")
         self.updates += 1
         if self.updates % self.cfg.master_target_every == 0:
             self.target.load_state_dict(self.net.state_dict())
-        return {"master_loss": loss.item(), "master_q": q.mean().item()}
+        return {"master_loss": loss, "master_q": q.mean().item()}
 
     def modules(self) -> dict[str, torch.nn.Module]:
         return {"net": self.net, "target": self.target}

@@ -56,7 +56,7 @@ def test_experience_crosses_processes_and_bad_payloads_are_rejected():
         e.seq = seq
         sums.append(int(e.frames.sum()))
         pub.put(P.encode(e))
-    for junk in (b"", b"\x00\x01", P.encode(P.Weights(1, "drq", "{}", b"12345678")), b"\xc1" * 50, b"{}"):
+    for junk in (b"", b"\x00\x01", P.encode(P.Weights("l0", 1, "drq", "{}", b"12345678")), b"\xc1" * 50, b"{}"):
         pub.put(junk)
     result = out.get(timeout=60)
     proc.join(timeout=30)

@@ -26,6 +26,7 @@ from navctl.common.config import preset
 from navctl.common.env import UAVNavEnv
 from navctl.common.rollout import run_episode
 from navctl.common.threads import decide
+from navctl.learner.contract import Contract
 from navctl.learner.ingest import Ingest
 from navctl.learner.replay import Replay
 from navctl.learner.service import Learner, LearnerOptions
@@ -44,7 +45,7 @@ def test_actor_stream_rebuilds_the_serial_replay():
     cfg = preset("cpu", "htaradrq", height=16, width=24, net=TINY_NET, sub_steps=3)
     envs = [UAVNavEnv("open", height=16, width=24), UAVNavEnv("open", height=16, width=24)]
     serial, distributed = Replay(cfg), Replay(cfg)
-    ingest = Ingest(distributed, cfg.effective_m)
+    ingest = Ingest(distributed, Contract.of(cfg, P.MAX_BATCH))
     agents = [Agent.fresh(cfg, seed=5), Agent.fresh(cfg, seed=5)]
     batcher = ExperienceBatcher("a-1", "inc", lambda: 0)
 
@@ -126,8 +127,13 @@ def test_a_joint_run_waits_for_every_scenes_last_evaluation(tmp_path):
         session.declare_subscriber(keys.learner_status, lambda _sample: up.set())
         pub = session.declare_publisher(keys.eval_reports)
 
-        def report(env: str) -> None:
-            pub.put(P.encode(P.EvalReport(actor=f"eval-{env}", env=env, step=400, version=1, episodes=2,
+        def report(env: str) -> None:  # an evaluator says what it evaluates (its stats), then reports
+            session.put(keys.stats(f"eval-{env}"), P.encode(P.ActorStats(
+                actor=f"eval-{env}", role="eval", incarnation="e0", host="h", pid=1, env=env, episodes=2,
+                env_steps=8, successes=1, collisions=1, timeouts=0, mean_return=0.0, steps_per_s=1.0,
+                applied_version=1, restarts=0)))
+            time.sleep(0.5)
+            pub.put(P.encode(P.EvalReport(actor=f"eval-{env}", env=env, step=400, version=0, episodes=2,
                                           success_rate=0.5, collision_rate=0.5, timeout_rate=0.0,
                                           mean_collision_steps=3.0, mean_return=0.0, mean_steps=4.0)))
 

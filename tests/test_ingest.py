@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from navctl.common import protocol as P
 from navctl.common.config import preset
-from navctl.learner.ingest import Ingest, RateLimiter
+from navctl.learner.contract import Contract
+from navctl.learner.ingest import AGE_OUT_S, ID_MEMORY, MAX_ACTORS, SEQ_WINDOW, Ingest, RateLimiter
 from navctl.learner.replay import Replay
 from test_learning import TINY_NET
 
@@ -58,7 +61,7 @@ class FakeActor:
 
 def make_ingest(algo="htaradrq", lag=None):
     cfg = preset("cpu", algo, height=16, width=24, batch_size=8, net=TINY_NET)
-    return Ingest(Replay(cfg), cfg.effective_m, lag), cfg
+    return Ingest(Replay(cfg), Contract.of(cfg, P.MAX_BATCH), lag), cfg
 
 
 def test_windows_span_batches_and_never_mix_actors():
@@ -100,12 +103,104 @@ def test_lost_duplicate_stale_and_new_incarnation_are_counted():
     assert c.lost == lost_before
 
 
-def test_wrong_frame_size_is_refused():
-    ingest, _ = make_ingest()
-    big = FakeActor("a", 1).batch(2)
-    big.frames = np.zeros((len(big.obs_ids), 36, 64), np.uint8)
-    with pytest.raises(ValueError, match="36x64 frames, the learner stores 16x24"):
-        ingest.insert(big, 0)
+def _lie(field: str, value):
+    def change(m: P.Experience) -> None:
+        if field in ("policy_version", "seq"):
+            setattr(m, field, value)
+        else:
+            arr = getattr(m, field).copy()
+            arr.flat[0] = value
+            setattr(m, field, arr)
+    return change
+
+
+def _big_frames(m: P.Experience) -> None:
+    m.frames = np.zeros((len(m.obs_ids), 36, 64), np.uint8)
+
+
+def _too_many(m: P.Experience) -> None:
+    big = FakeActor("a", 1, length=10 ** 6).batch(P.MAX_BATCH + 1)
+    for name in ("obs_ids", "prev_ids", "frames", "states", "sub_obs", "sub_next", "sub_policy", "action",
+                 "reward", "terminated", "truncated"):
+        setattr(m, name, getattr(big, name))
+
+
+LIES = {  # well-formed batches no honest actor of this run sends, and the words of their refusal
+    "reward 3e38": (_lie("reward", 3e38), "a reward of 3e\\+38"),
+    "reward just beyond one step": (_lie("reward", 1.001), "at most 1"),
+    "master reward": (_lie("master_reward", 1e6), "master reward beyond 5 steps"),
+    "state outside its space": (_lie("states", 7.0), "outside the env's observation space"),
+    "sub-policy beyond M": (_lie("sub_policy", 3), "beyond the run's M = 3"),
+    "master choice beyond M": (_lie("choice", 100), "beyond the run's M = 3"),
+    "segment beyond N": (_lie("master_steps", 30_000), "longer than N = 5"),
+    "version from the future": (_lie("policy_version", 10 ** 15), "this learner is at v0"),
+    "frames of another size": (_big_frames, "36x64 frames, the run's are 16x24"),
+    "a batch beyond the protocol's": (_too_many, "more than a batch of 64"),
+}
+
+
+@pytest.mark.parametrize("lie", sorted(LIES))
+def test_a_batch_that_breaks_the_runs_contract_is_refused_whole(lie):
+    """Poisoned batches (a reward of 3e38 made every parameter NaN within
+    25 s) are refused whole: nothing of them reaches the replay, no count
+    moves but the actor's refusals, and the actor's next honest batch goes in
+    (its master segment and first transition start in the refused batch)."""
+    ingest, cfg = make_ingest()
+    a = FakeActor("a", 1)
+    ingest.insert(a.batch(3), 0)
+    before = (ingest.replay.store.count, [r.added for r in ingest.replay.sub], ingest.replay.master.added,
+              vars(ingest.counts).copy(), ingest.actors["a"].next_seq)
+    change, words = LIES[lie]
+    bad = a.batch(3)
+    change(bad)
+    with pytest.raises(P.ProtocolError, match=words) as refused:
+        ingest.insert(bad, learner_version=0)
+    assert refused.value.reason == "contract"
+    after = (ingest.replay.store.count, [r.added for r in ingest.replay.sub], ingest.replay.master.added,
+             vars(ingest.counts).copy(), ingest.actors["a"].next_seq)
+    assert after == before and ingest.actors["a"].refused == 1
+    # the next honest batch goes in, less its first transition, which reached back into the refused one
+    assert ingest.insert(a.batch(3), 0) == 2 and ingest.counts.orphaned == 2
+
+
+def test_sequence_leaps_are_refused_and_tracks_are_bounded():
+    """A batch numbered 2^62 froze ingest (2^62 "lost" batches); 400 made-up
+    actor ids each kept an id map: now a leap beyond the window is refused,
+    the honest stream goes on, and the table of actors is bounded, aged by
+    time, its memory fixed per actor."""
+    clock = [0.0]
+    cfg = preset("cpu", "htaradrq", height=16, width=24, batch_size=8, net=TINY_NET)
+    ingest = Ingest(Replay(cfg), Contract.of(cfg, P.MAX_BATCH), clock=lambda: clock[0])
+    a = FakeActor("a", 1)
+    ingest.insert(a.batch(3), 0)
+    honest = a.batch(3)
+    with pytest.raises(P.ProtocolError, match="jumps from batch 1 to 4611686018427387904") as refused:
+        ingest.insert(dataclasses.replace(honest, seq=2 ** 62), 0)
+    assert refused.value.reason == "sequence" and ingest.counts.lost == 0
+    # the honest stream goes on where it was
+    assert ingest.insert(honest, 0) == 3 and ingest.counts.lost == ingest.counts.duplicate == 0
+    within = a.batch(3)
+    within.seq += SEQ_WINDOW  # a gap within the window is batches lost on the way
+    ingest.insert(within, 0)
+    assert ingest.counts.lost == SEQ_WINDOW
+    for i in range(MAX_ACTORS - 1):
+        ingest.insert(FakeActor(f"made-up-{i}", 2).batch(1), 0)
+    assert len(ingest.actors) == MAX_ACTORS
+    with pytest.raises(P.ProtocolError, match="no room for newcomer") as refused:
+        ingest.insert(FakeActor("newcomer", 3).batch(1), 0)
+    assert refused.value.reason == "quota"
+    clock[0] = AGE_OUT_S + 1  # now everyone is old: the oldest (actor "a") makes room
+    ingest.insert(FakeActor("newcomer", 3).batch(1), 0)
+    assert "newcomer" in ingest.actors and "a" not in ingest.actors and len(ingest.actors) == MAX_ACTORS
+    # an id map holds ID_MEMORY slots whatever ids arrive
+    huge = FakeActor("newcomer", 3).batch(2)
+    huge.seq, huge.obs_ids = 1, huge.obs_ids + 10 ** 15
+    huge.prev_ids = np.where(huge.prev_ids >= 0, huge.prev_ids + 10 ** 15, -1)
+    huge.sub_obs, huge.sub_next = huge.sub_obs + 10 ** 15, huge.sub_next + 10 ** 15
+    huge.master_obs, huge.master_next = huge.master_obs + 10 ** 15, huge.master_next + 10 ** 15
+    assert ingest.insert(huge, 0) == 2
+    ids = ingest.actors["newcomer"].ids
+    assert ids.oid.nbytes + ids.index.nbytes == 16 * ID_MEMORY
 
 
 @pytest.mark.parametrize("actors", [1, 4])

@@ -31,7 +31,7 @@ def experience(n=6, m=5, k=1, h=36, w=64, seed=0) -> P.Experience:
 def weights() -> P.Weights:
     cfg = preset("cpu", "drq")
     sd = {k: v.contiguous() for k, v in SubPolicy(cfg.net, cfg.algo).state_dict().items()}
-    return P.Weights(version=4, algo="drq", config=cfg.to_json(), tensors=save(sd))
+    return P.Weights(learner="l0", version=4, algo="drq", config=cfg.to_json(), tensors=save(sd))
 
 
 def stats() -> P.ActorStats:
@@ -41,9 +41,9 @@ def stats() -> P.ActorStats:
 
 
 def status() -> P.LearnerStatus:
-    return P.LearnerStatus(run="r", algo="htaradrq", version=9, updates=100, env_steps=120, replay_fill=0.1,
-                           updates_per_s=9.5, ingest_per_s=20.0, lost_batches=0, stale_dropped=0, rejected=2,
-                           policy_lag=1.5, epsilon=0.3, insert_credit=500)
+    return P.LearnerStatus(run="r", learner="l0", algo="htaradrq", version=9, updates=100, env_steps=120,
+                           replay_fill=0.1, updates_per_s=9.5, ingest_per_s=20.0, lost_batches=0, stale_dropped=0,
+                           rejected=2, policy_lag=1.5, epsilon=0.3, insert_credit=500, rejects={"malformed": 2})
 
 
 def report() -> P.EvalReport:
@@ -96,7 +96,7 @@ def bad_payloads() -> list[tuple[str, bytes, str, str]]:
              ("not a map", _pack([1, 2, 3]), "experience", "not a map"),
              ("huge", b"\x00" * (P.MAX_MESSAGE_BYTES + 1), "experience", "more than"),
              ("wrong kind", P.encode(stats()), "experience", "expected a experience"),
-             ("bad weights blob", P.encode(P.Weights(1, "drq", "{}", b"\x10" + b"\x00" * 20)), "weights",
+             ("bad weights blob", P.encode(P.Weights("l0", 1, "drq", "{}", b"\x10" + b"\x00" * 20)), "weights",
               "safetensors")]
     w = weights()
     for label, config, match in (("config not json", "{", "config is not one this navctl reads"),
@@ -104,7 +104,7 @@ def bad_payloads() -> list[tuple[str, bytes, str, str]]:
                                   "unknown config keys: net.bogus"),
                                  ("config of another algo", w.config.replace('"augment": true', '"augment": false'),
                                   "config trains sac, the message says drq")):
-        cases.append((label, P.encode(P.Weights(w.version, w.algo, config, w.tensors)), "weights", match))
+        cases.append((label, P.encode(P.Weights(w.learner, w.version, w.algo, config, w.tensors)), "weights", match))
 
     def variant(label: str, match: str, **changes):
         body = {**good, **changes}
@@ -133,6 +133,22 @@ def bad_payloads() -> list[tuple[str, bytes, str, str]]:
     variant("zero-step segment", "at least one step", master_steps=P.pack_array(np.zeros(1, np.int16)))
     variant("huge frames", "too large", frames=P.pack_array(np.zeros((6, 1100, 1000), np.uint8)),
             states=P.pack_array(np.zeros((6, 3), np.float32)))
+    # well-formed, but no honest sender gives these values
+    overflow = P.pack_array(experience().frames)
+    overflow["shape"] = [2 ** 32, 2 ** 32, 2 ** 2]  # wraps to 0 elements in int64: used to escape as ValueError
+    overflow["data"] = b""
+    variant("shape overflows int64", "do not fill shape", frames=overflow)
+
+    def lie(label: str, msg, match: str, **changes) -> None:
+        cases.append((label, _pack({**_body(msg), **changes}), msg.kind, match))
+
+    lie("eval step beyond int64", report(), "does not fit an int64", step=2 ** 64 - 1)
+    lie("status counter beyond int64", status(), "does not fit an int64", lost_batches=2 ** 64 - 1)
+    lie("eval scene with spaces", report(), "scene 'A B'", env="A B")
+    lie("eval success above 1", report(), "not a fraction", success_rate=2.0)
+    lie("eval of no episodes", report(), "no episodes", episodes=0)
+    lie("stats of an unknown role", stats(), "role 'admin'", role="admin")
+    lie("epsilon beyond 1", status(), "epsilon 5.0", epsilon=5.0)
     return cases
 
 
