@@ -487,24 +487,30 @@ def status(run: str = RunOpt,
                       if a in stats else {"id": a} for a in sorted(alive)]}
     if as_json:
         typer.echo(json.dumps(doc))
-        return
     ln = doc["learner"]
+    if ln is None and not doc["actors"]:  # a wrong address, run or credentials look just like this
+        say_error(f"run {run}: nothing answered within {wait:g} s (no learner, no actor): check --connect, "
+                  "--run and, on a secured bus, the credentials")
+        raise typer.Exit(1)
+    if as_json:
+        return
     if ln is None:
         typer.echo(f"run {run}: no learner seen")
     else:
+        rejects = ", ".join(f"{k} {v}" for k, v in sorted(ln["rejects"].items()))
         typer.echo(f"run {run}: learner {ln['algo']} v{ln['version']}  {ln['updates']} updates  "
                    f"{ln['env_steps']} env steps  replay {ln['replay_fill']:.0%}  {ln['updates_per_s']:.1f} upd/s  "
                    f"{ln['ingest_per_s']:.1f} steps/s in  lost {ln['lost_batches']}  stale {ln['stale_dropped']}  "
-                   f"rejected {ln['rejected']}  policy lag {ln['policy_lag']:.0f}")
+                   f"rejected {ln['rejected']}{f' ({rejects})' if rejects else ''}  policy lag {ln['policy_lag']:.0f}")
     typer.echo(f"{'actor':<24}{'host':<16}{'pid':>8} {'env':<6}{'steps/s':>8}{'version':>9}{'restarts':>9}"
-               f"{'episodes':>9}{'success':>8}")
+               f"{'episodes':>9}{'success':>8}{'rejected':>9}")
     for a in doc["actors"]:
         if "pid" not in a:
             typer.echo(f"{a['id']:<24}(alive, no stats yet)")
             continue
         rate = a["successes"] / a["episodes"] if a["episodes"] else 0.0
         typer.echo(f"{a['id']:<24}{a['host'][:15]:<16}{a['pid']:>8} {a['env']:<6}{a['steps_per_s']:>8.1f}"
-                   f"{a['applied_version']:>9}{a['restarts']:>9}{a['episodes']:>9}{rate:>8.0%}")
+                   f"{a['applied_version']:>9}{a['restarts']:>9}{a['episodes']:>9}{rate:>8.0%}{a['rejected']:>9}")
 
 
 @app.command("eval")

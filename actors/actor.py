@@ -393,7 +393,7 @@ class Actor:
             successes=self.successes, collisions=self.collisions, timeouts=self.timeouts,
             mean_return=float(np.mean(self.returns)) if self.returns else 0.0,
             steps_per_s=self.steps_per_s, applied_version=max(self.version, 0),
-            restarts=self.spec.restarts)))
+            restarts=self.spec.restarts, rejected=P.saturate(self.link.rejected.count))))
 
     def run(self) -> None:
         if not self.wait_for_weights():

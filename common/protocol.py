@@ -424,6 +424,7 @@ class ActorStats:
     steps_per_s: float
     applied_version: int
     restarts: int
+    rejected: int      # messages this actor refused (malformed, another learner's, implausible versions)
 
     kind = "stats"
 

@@ -14,9 +14,9 @@ for everything it does not insert:
   window instead (counted in `broken_windows`).
 A batch that breaks the run's contract (navctl.learner.contract: batch size,
 frame size, rewards, states, indices, a version from the future) is refused
-whole, and so is one whose sequence number leaps more than `SEQ_WINDOW`
-batches ahead (an honest stream cannot: an actor sends only while the
-learner hears it); both raise ProtocolError and change nothing.
+whole by `admit`, and `insert` refuses one whose sequence number leaps more
+than `SEQ_WINDOW` batches ahead (an honest stream cannot: an actor sends only
+while the learner hears it); both raise ProtocolError and change nothing.
 
 Memory is bounded whatever peers send: each actor's id map is a fixed ring
 of `ID_MEMORY` slots, and at most `MAX_ACTORS` actors are tracked; when the
@@ -120,16 +120,22 @@ class Ingest:
         track = self.actors[msg.actor] = ActorTrack(msg.incarnation, next_seq=msg.seq, refused=refused)
         return track
 
-    def insert(self, msg: Experience, learner_version: int) -> int:
-        """Insert one batch; returns the sub transitions it added. A refused
-        batch raises ProtocolError and leaves every count but its actor's
-        `refused` as it was."""
+    def admit(self, msg: Experience, learner_version: int) -> None:
+        """The run's contract, before a batch takes any room: ProtocolError
+        (counted in its actor's `refused`) or nothing. The learner admits in
+        its bus callback, so a lying batch never even waits in the inbox."""
         try:
             self.contract.check(msg, learner_version)
         except ProtocolError:
-            if msg.actor in self.actors:
-                self.actors[msg.actor].refused += 1
+            track = self.actors.get(msg.actor)
+            if track is not None:
+                track.refused += 1
             raise
+
+    def insert(self, msg: Experience, learner_version: int) -> int:
+        """Insert one admitted batch; returns the sub transitions it added. A
+        sequence leap or a full actor table raises ProtocolError and leaves
+        every count but the actor's `refused` as it was."""
         track = self._track(msg)
         track.heard = self.clock()
         c = self.counts

@@ -139,6 +139,7 @@ class Learner:
             msg = P.decode(payload, "experience")
             if P.actor_of(sample.key_expr) != msg.actor:
                 raise P.ProtocolError(f"experience of {msg.actor!r} published under {sample.key_expr}")
+            self.ingest.admit(msg, self.algo.counters.version)
             with self.queued_lock:
                 if self.queued_by_actor.get(msg.actor, 0) >= self.opts.per_actor_batches:
                     raise P.ProtocolError(f"experience: {msg.actor} has {self.opts.per_actor_batches} batches "
@@ -201,7 +202,7 @@ class Learner:
                 ends = self.ingest.counts.episode_ends
                 try:
                     added = self.ingest.insert(msg, c.version)
-                except P.ProtocolError as e:  # refused whole: the run's contract, a sequence leap, no room
+                except P.ProtocolError as e:  # refused whole: a sequence leap, no room for another actor
                     self.rejections.add(e)
                     added = 0
                 except Exception as e:  # noqa: BLE001 - whatever one batch holds, the learner goes on

@@ -31,6 +31,7 @@ from navctl.learner.ingest import Ingest
 from navctl.learner.replay import Replay
 from navctl.learner.service import Learner, LearnerOptions
 from test_cli import NAVCTL
+from test_hostile import attack, memory_mb, unharmed
 from test_learning import TINY_NET
 
 TINY_SETS = ["--set", "height=16", "--set", "width=24", "--set", "batch_size=8", "--set", "net.filters=8",
@@ -131,7 +132,7 @@ def test_a_joint_run_waits_for_every_scenes_last_evaluation(tmp_path):
             session.put(keys.stats(f"eval-{env}"), P.encode(P.ActorStats(
                 actor=f"eval-{env}", role="eval", incarnation="e0", host="h", pid=1, env=env, episodes=2,
                 env_steps=8, successes=1, collisions=1, timeouts=0, mean_return=0.0, steps_per_s=1.0,
-                applied_version=1, restarts=0)))
+                applied_version=1, restarts=0, rejected=0)))
             time.sleep(0.5)
             pub.put(P.encode(P.EvalReport(actor=f"eval-{env}", env=env, step=400, version=0, episodes=2,
                                           success_rate=0.5, collision_rate=0.5, timeout_rate=0.0,
@@ -171,8 +172,8 @@ def malformed(n: int):
 class Bus:
     """A test's own session on the run's bus: the newest learner status and actor stats."""
 
-    def __init__(self, endpoint: str, run: str):
-        self.session = open_session("peer", connect=[endpoint])
+    def __init__(self, endpoint: str, run: str, session: zenoh.Session | None = None):
+        self.session = session or open_session("peer", connect=[endpoint])
         self.keys = P.Keys(run)
         self.status: P.LearnerStatus | None = None
         self.stats: dict[str, P.ActorStats] = {}
@@ -214,7 +215,9 @@ def _pid_alive(pid: int) -> bool:
 def test_learner_up_actors_status_restarts_and_resume(tmp_path):
     """The multi-process story on loopback: `learner up` and `actors --n 2`
     meet; `status --json` shows both; a late session gets weights at once;
-    10,000 malformed payloads on each learner key are rejected and counted; a killed actor is
+    10,000 malformed payloads on each learner key are rejected and counted; a
+    peer that lies in well-formed messages (tests/test_hostile.py) changes
+    nothing; a killed actor is
     restarted; the learner stops with a checkpoint on SIGINT and a resumed
     learner continues counters, weight versions and its replay while the same
     actors reconnect; SIGTERM stops the supervisor and every actor."""
@@ -262,8 +265,19 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
                 sent += 1
             pub.undeclare()
         bus.wait(lambda: bus.status.rejected >= sent, procs=(learner, actors))
-        assert bus.status.rejected == sent
+        assert bus.status.rejected == sent == bus.status.rejects["malformed"]
         bus.wait(lambda: bus.status.updates > updates, procs=(learner, actors))
+        # a peer that speaks the protocol and lies, every class, while training runs
+        rss = memory_mb(learner.pid)
+        current = next(r.ok for r in bus.session.get(bus.keys.weights, timeout=2.0) if r.ok is not None)
+        lies = attack(bus.session, bus.keys, bus.status, bus.stats["t-0"],
+                      P.decode(current.payload.to_bytes(), "weights"), 16, 24)
+        want = {"malformed": sent + 3, "eval": 1, "sequence": 3, "contract": 6}
+        bus.wait(lambda: all(bus.status.rejects.get(k, 0) >= n for k, n in want.items()), procs=(learner, actors))
+        outcome = unharmed(bus, (learner, actors), learner.pid, rss, ("t-0", "t-1"))
+        print("hostile peer:", lies, outcome)
+        assert {k: outcome["rejects"].get(k, 0) for k in want} == want
+        assert all(n >= 3 for n in outcome["actor_rejected"].values()), "each actor refused the forged weights"
         # kill an actor: the supervisor restarts it
         pid = ids["t-0"]["pid"]
         os.kill(pid, signal.SIGKILL)

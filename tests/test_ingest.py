@@ -19,8 +19,10 @@ class FakeActor:
     """An actor's stream: episodes of `length` steps, frames encoding
     (actor, episode, step), cut into batches of `per_batch` transitions."""
 
-    def __init__(self, name: str, actor_code: int, length: int = 7, incarnation: str = "i0"):
+    def __init__(self, name: str, actor_code: int, length: int = 7, incarnation: str = "i0",
+                 shape: tuple[int, int] = (16, 24)):
         self.name, self.code, self.length, self.incarnation = name, actor_code, length, incarnation
+        self.shape = shape
         self.next_id, self.seq, self.episode, self.t, self.prev = 0, 0, 0, 0, -1
         self.version = 0
 
@@ -54,8 +56,8 @@ class FakeActor:
         return P.decode(P.encode(msg), "experience")  # exactly what the learner would see
 
     def _frame(self) -> np.ndarray:
-        f = np.zeros((16, 24), np.uint8)
-        f[0, 0], f[0, 1], f[0, 2] = self.code, self.episode % 256, self.t
+        f = np.zeros(self.shape, np.uint8)
+        f[0, 0], f[0, 1], f[0, 2] = self.code, self.episode % 256, self.t % 256
         return f
 
 
@@ -154,7 +156,7 @@ def test_a_batch_that_breaks_the_runs_contract_is_refused_whole(lie):
     bad = a.batch(3)
     change(bad)
     with pytest.raises(P.ProtocolError, match=words) as refused:
-        ingest.insert(bad, learner_version=0)
+        ingest.admit(bad, learner_version=0)
     assert refused.value.reason == "contract"
     after = (ingest.replay.store.count, [r.added for r in ingest.replay.sub], ingest.replay.master.added,
              vars(ingest.counts).copy(), ingest.actors["a"].next_seq)

@@ -37,7 +37,7 @@ def weights() -> P.Weights:
 def stats() -> P.ActorStats:
     return P.ActorStats(actor="actor-1", role="train", incarnation="x9", host="h", pid=42, env="A", episodes=3, env_steps=90,
                         successes=1, collisions=2, timeouts=0, mean_return=1.5, steps_per_s=800.0,
-                        applied_version=4, restarts=0)
+                        applied_version=4, restarts=0, rejected=1)
 
 
 def status() -> P.LearnerStatus:

@@ -223,3 +223,47 @@ def test_only_the_authenticated_pilot_commands_the_bridge(tmp_path, router):
         for s in (*sessions.values(), stranger):
             s.close()
         ap.close()
+
+
+def test_a_liar_with_an_actors_credentials_changes_nothing(tmp_path, router):
+    """The hostile peer of tests/test_hostile.py on the secured bus, as user
+    `actor` (what a stolen actor password allows): learner and two actors
+    train through the router; afterwards every process is alive, the weights
+    finite, training going on, both actors on the learner's weights."""
+    from test_distributed import TINY_SETS, Bus
+    from test_hostile import attack, memory_mb, unharmed
+
+    run, out = "sec-hostile", tmp_path / "run"
+    files = {u: client_file(tmp_path, router, u, USERS[u]) for u in ("learner", "actor")}
+    popen = lambda cmd: subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # noqa
+    learner = popen([NAVCTL, "learner", "up", "--run", run, "--env", "open", "--out", str(out), "--zenoh-config",
+                     str(files["learner"]), "--steps", "1000000", "--publish-every", "5", "--set", "seed_steps=100",
+                     *TINY_SETS])
+    actors = popen([NAVCTL, "actors", "--n", "2", "--run", run, "--env", "open", "--zenoh-config",
+                    str(files["actor"]), "--prefix", "t", "--no-evaluators"])
+    bus = Bus(router, run, client(tmp_path, router, "learner", USERS["learner"]))  # reads status and stats
+    liar = client(tmp_path, router, "actor", USERS["actor"])
+    try:
+        procs = (learner, actors)
+        bus.wait(lambda: bus.status and bus.status.updates > 0
+                 and all(a in bus.stats and bus.stats[a].applied_version >= 2 for a in ("t-0", "t-1")), procs=procs)
+        rss = memory_mb(learner.pid)
+        current = next(r.ok for r in liar.get(bus.keys.weights, timeout=2.0) if r.ok is not None)
+        lies = attack(liar, bus.keys, bus.status, bus.stats["t-0"], P.decode(current.payload.to_bytes(), "weights"),
+                      16, 24)
+        want = {"malformed": 3, "eval": 1, "sequence": 3, "contract": 6}
+        bus.wait(lambda: all(bus.status.rejects.get(k, 0) >= n for k, n in want.items()), procs=procs)
+        outcome = unharmed(bus, procs, learner.pid, rss, ("t-0", "t-1"), query=liar)
+        print("hostile peer with an actor's credentials:", lies, outcome)
+        assert {k: outcome["rejects"].get(k, 0) for k in want} == want
+        assert outcome["actor_rejected"] == {"t-0": 0, "t-1": 0}, "forged weights and status never reach an actor"
+    finally:
+        liar.close()
+        bus.close()
+        for p in (learner, actors):
+            p.terminate()
+        for p in (learner, actors):
+            try:
+                p.wait(60)
+            except subprocess.TimeoutExpired:
+                p.kill()
