@@ -12,7 +12,7 @@ from typing import Optional
 
 import typer
 
-from navctl.clikit import ConnectOpt, ZenohConfigOpt, command_group
+from navctl.clikit import ConnectOpt, ZenohConfigOpt, bounded, command_group
 from navctl.clikit import default_connect as _default_connect
 from navctl.clikit import fail as _fail
 from navctl.clikit import say_error
@@ -32,6 +32,9 @@ app.add_typer(deploy_app, name="deploy")
 experiment_app = command_group("The paper's experiments on A, B, C: one resumable protocol.")
 app.add_typer(experiment_app, name="experiment")
 
+# actor processes one command starts on one host: each is a pybullet scene and a
+# policy (~150 MB); a larger fleet is several hosts' `navctl actors`
+MAX_LOCAL_ACTORS = 128
 EnvOpt = typer.Option("A", "--env", "-e", help="scene: A, B, C, open (or its name / gymnasium id)")
 SeedOpt = typer.Option(0, "--seed", help="seed of the first episode (episode k uses seed+k)")
 LayoutOpt = typer.Option(0, "--layout-seed", help="layout of the scene; other seeds give unseen layouts")
@@ -280,7 +283,7 @@ def train(algo: str = AlgoOpt,
           seed: Optional[int] = typer.Option(None, help="default 0; on --resume the run's own"),
           out: Path = typer.Option(..., "--out", "-o"),
           resume: bool = typer.Option(False, help="continue the run in --out from its last checkpoint"),
-          actors: int = typer.Option(2, "--actors", min=1, help="actor processes on this machine"),
+          actors: int = bounded(2, (1, MAX_LOCAL_ACTORS), "--actors", help="actor processes on this machine"),
           serial: bool = typer.Option(False, "--serial", help="Algorithm 1 in this one process, no bus"),
           free_running: bool = typer.Option(False, help="update as fast as possible (no insert ratio)"),
           threads: Optional[int] = typer.Option(None, "--threads", min=1, help="the learner's torch threads "
@@ -360,11 +363,11 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
                seed: int = typer.Option(0), free_running: bool = typer.Option(False, help="ignore the insert ratio"),
                publish_every: int = typer.Option(20, min=1, help="sub updates between weight publications"),
                max_policy_lag: int = typer.Option(5000, min=0, help="drop batches acted this many versions ago"),
-               checkpoint_every: float = typer.Option(300.0, min=1.0, help="seconds between checkpoints"),
+               checkpoint_every: float = bounded(300.0, (1.0, 86_400.0), help="seconds between checkpoints"),
                device: str = typer.Option("cpu", help="torch device of the updates (cuda on a GPU host)"),
                threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads (default: the "
                                                      "cores less --local-actors, at least 1)"),
-               local_actors: int = typer.Option(0, "--local-actors", min=0, max=1024,
+               local_actors: int = bounded(0, (0, MAX_LOCAL_ACTORS), "--local-actors",
                                                 help="actor processes you run on this host beside it "
                                                      "(`navctl actors`), so its threads leave them cores"),
                sets: list[str] = SetOpt) -> None:
@@ -399,7 +402,7 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
 
 
 @app.command("actors")
-def actors_cmd(n: int = typer.Option(2, "--n", min=1, help="training actor processes"), run: str = RunOpt,
+def actors_cmd(n: int = bounded(2, (1, MAX_LOCAL_ACTORS), "--n", help="training actor processes"), run: str = RunOpt,
                env: str = typer.Option("A", "--env", help="scene(s); A,B,C spreads the actors over them"),
                connect: list[str] = typer.Option([], "--connect", help="the learner's (or a router's) endpoint "
                                                  "(default tcp/127.0.0.1:7447, or the --zenoh-config file's)"),
@@ -442,7 +445,7 @@ def status(run: str = RunOpt,
            connect: list[str] = typer.Option([], "--connect", help="a learner or router (default "
                                              "tcp/127.0.0.1:7447, or the --zenoh-config file's)"),
            zenoh_config: Optional[Path] = ZenohConfigOpt,
-           wait: float = typer.Option(3.0, min=0.5, help="seconds to listen for status and stats"),
+           wait: float = bounded(3.0, (0.5, 600.0), help="seconds to listen for status and stats"),
            as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
     """The learner (version, updates, replay fill, rates, lost batches, policy
     lag) and every live actor (host, pid, env, steps/s, applied version, restarts)."""
@@ -561,7 +564,7 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
                   algo: str = typer.Option("htaradrq"),
                   variant: str = typer.Option("paper", "--variant", help="variant(s), comma-separated: paper, "
                                               "fast; several are measured side by side"),
-                  seconds: float = typer.Option(5.0, min=0.1, help="seconds per round"),
+                  seconds: float = bounded(5.0, (0.1, 3600.0), help="seconds per round"),
                   rounds: int = typer.Option(3, min=1, help="rounds per code tree and variant, interleaved"),
                   device: str = typer.Option("cpu", help="cpu or cuda"),
                   threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads (default: "
@@ -613,10 +616,10 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
 @bench_app.command("time-to-success")
 def bench_time_to_success(out: Path = typer.Option(..., "--out", "-o", help="a new folder for the run and its log"),
                           env: str = typer.Option("A", "--env"),
-                          target: float = typer.Option(0.9, min=0.0, max=1.0, help="success rate to reach"),
-                          minutes: float = typer.Option(15.0, min=0.5, max=24 * 60.0, help="wall-clock limit"),
+                          target: float = bounded(0.9, (0.0, 1.0), help="success rate to reach"),
+                          minutes: float = bounded(15.0, (0.5, 24 * 60.0), help="wall-clock limit"),
                           variant: str = VariantOpt,
-                          actors: int = typer.Option(2, "--actors", min=1, max=256),
+                          actors: int = bounded(2, (1, MAX_LOCAL_ACTORS), "--actors"),
                           eval_every: int = typer.Option(1000, min=100, help="env steps between evaluations "
                                                          "(the main job's 5,000 gives one point in 10 minutes)"),
                           eval_episodes: int = typer.Option(40, min=1, max=1000),
@@ -669,7 +672,7 @@ def bench_gpu(out: Path = typer.Option(..., "--out", "-o", help="a new folder fo
                                         "(what the test suite runs on a CPU)"),
               actors: Optional[int] = typer.Option(None, "--actors", min=1, max=256,
                                                    help="default: the cores less 4, at most 12"),
-              minutes: float = typer.Option(3.0, min=0.1, max=30.0, help="length of the training run"),
+              minutes: float = bounded(3.0, (0.1, 30.0), help="length of the training run"),
               json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
     """A GPU host's figures in one command (under ten minutes): paper and cpu
     preset updates/s, paper and fast variants, and a short training run's env
@@ -714,7 +717,7 @@ def bench_transport(actors: str = typer.Option("1,2,4", help="receiver counts fo
 
 @bench_app.command("system")
 def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Option("1,2,4"),
-                 seconds: float = typer.Option(60.0, min=0.1, help="per actor count"), variant: str = VariantOpt,
+                 seconds: float = bounded(60.0, (0.1, 3600.0), help="per actor count"), variant: str = VariantOpt,
                  threads: Optional[int] = typer.Option(None, "--threads", min=1, help="the learner's torch threads "
                                                        "(default: as `navctl train` decides for each count)"),
                  sets: list[str] = SetOpt,
@@ -966,7 +969,7 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                    only: Optional[str] = typer.Option(None, help="comma list of run names, trained in "
                                                       "that order"),
                    group: Optional[str] = typer.Option(None, help="main, ablation, joint or baseline"),
-                   actors: int = typer.Option(2, "--actors", min=1, help="actor processes per run"),
+                   actors: int = bounded(2, (1, MAX_LOCAL_ACTORS), "--actors", help="actor processes per run"),
                    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="runs trained at the same time, "
                                             "each logging to ROOT/NAME.log"),
                    episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene"),

@@ -33,6 +33,27 @@ def fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+def bounded(default, limits: tuple, *decls: str, help: str = ""):
+    """A numeric option that must be finite and lie in `limits` = (lo, hi)
+    or (lo, hi, lo_open), checked as the command line is parsed: anything
+    else is one line and exit 2 (typer's own `min`/`max` let NaN and inf
+    through)."""
+    from navctl.common.limits import within
+
+    lo, hi, lo_open = (*limits, False)[:3]
+
+    def check(ctx: typer.Context, param, value):
+        if value is None or ctx.resilient_parsing:
+            return value
+        try:
+            return within(param.opts[0], value, lo, hi, lo_open)
+        except ValueError as e:
+            fail(str(e))
+
+    interval = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+    return typer.Option(default, *decls, callback=check, help=f"{help} {interval}".strip())
+
+
 def write_atomic(path: Path, text: str) -> None:
     """`path` holds the old text or the new, never part of one: files that a
     later command reads (a final test, the experiment's record) survive a

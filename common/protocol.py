@@ -477,7 +477,7 @@ class EvalReport:
 # converts to and from MAVLink's NED. Stamps are UNIX seconds: pilot, bridge
 # and sensors must share a clock (NTP/PTP across computers).
 
-CONTROL_ACTIONS = ("arm", "disarm", "offboard", "hold", "resume", "land", "kill")
+CONTROL_ACTIONS = ("arm", "disarm", "offboard", "hold", "resume", "land", "kill", "handover")
 
 
 @dataclass

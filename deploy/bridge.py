@@ -13,11 +13,18 @@ become MAVLink setpoints, behind a safety layer.
   `failsafe_after_s` more to failsafe; a resumed command stream changes
   nothing until the ground says `resume` again.
 - Commands are refused and counted when malformed, of another schema version,
-  non-finite, for another vehicle, out of order, replayed, older than
-  `max_command_age_s` or from the future, or from a retired pilot; accepted
-  ones are clamped to +-max_yaw_rate_deg and [0, max_speed].
-- Arming, mode changes, hold, resume, land and kill come only from control
-  messages on the control key (the ground station), never from the pilot.
+  non-finite, for another vehicle, out of order, replayed, more than
+  `SEQ_WINDOW` ahead of their pilot's sequence (refused, never adopted),
+  older than `max_command_age_s` or from the future, from a retired pilot,
+  or from a pilot other than the one flying without the ground station's
+  `handover` first (the first pilot heard is adopted; a new one takes over
+  only with consent); accepted ones are clamped to +-max_yaw_rate_deg and
+  [0, max_speed].
+- Arming, mode changes, hold, resume, land, kill and handover come only from
+  control messages on the control key (the ground station), never from the
+  pilot; their sequence is the sender's clock in nanoseconds and must lie
+  within `max_control_age_s` of the bridge's (a far-future one would make
+  every later order a replay).
 - Telemetry from MAVLink (position, velocity, attitude, mode, armed, battery)
   and the bridge's state (command age, state, rejects, events) go to the bus.
 """
@@ -35,7 +42,12 @@ from typing import Callable
 import numpy as np
 
 from navctl.common import protocol as P
+from navctl.common.limits import within
 from navctl.deploy import mavlink as M
+from navctl.deploy.safety import BRIDGE_LIMITS
+
+
+SEQ_WINDOW = 10_000  # commands a pilot's sequence may skip at once (17 min at 10 Hz)
 
 
 @dataclass(frozen=True)
@@ -57,14 +69,14 @@ class BridgeConfig:
     component: int = 191
 
     def validate(self) -> None:
+        """Every limit finite and inside its hard range (`BRIDGE_LIMITS`): no flag can
+        switch the deadman, the clamps or the fence off."""
         if self.failsafe_mode not in ("loiter", "land"):
             raise ValueError(f"failsafe mode must be loiter or land, got {self.failsafe_mode!r}")
         if self.autopilot not in ("auto", *M.DIALECTS):
             raise ValueError(f"autopilot must be auto, px4 or ardupilot, got {self.autopilot!r}")
-        if self.setpoint_hz < 10:
-            raise ValueError("setpoints must stream at 10 Hz or more")
-        if not 0 < self.max_yaw_rate_deg <= 60 or self.max_speed < 0:
-            raise ValueError("max yaw rate must lie in (0, 60] deg/s and max speed be >= 0")
+        for name, (lo, hi, lo_open) in BRIDGE_LIMITS.items():
+            within(name, getattr(self, name), lo, hi, lo_open)
 
 
 class Bridge:
@@ -86,6 +98,7 @@ class Bridge:
         self.last_valid = -math.inf          # local time of the last valid command
         self.pilot, self.last_seq, self.recent = "", -1, deque(maxlen=512)
         self.retired: set[str] = set()
+        self.handover = False                # the ground station lets a new pilot take over
         self.last_control = 0
         self.clamped = 0
         self.setpoints = 0
@@ -136,6 +149,12 @@ class Bridge:
         if c.pilot == self.pilot and c.seq <= self.last_seq:
             self._refuse("out-of-order", f"command {c.seq} after {self.last_seq}")
             return False
+        if c.pilot == self.pilot and c.seq > self.last_seq + SEQ_WINDOW:
+            self._refuse("seq-jump", f"command {c.seq} leaps from {self.last_seq}")
+            return False
+        if self.pilot and c.pilot != self.pilot and not self.handover:
+            self._refuse("other-pilot", f"pilot {c.pilot} without a handover from the ground (flying: {self.pilot})")
+            return False
         if now - c.stamp > self.cfg.max_command_age_s:
             self._refuse("stale", f"command {now - c.stamp:.3f} s old")
             return False
@@ -146,7 +165,7 @@ class Bridge:
             if self.pilot:
                 self.retired.add(self.pilot)
                 self._event(f"new-pilot {c.pilot}")
-            self.pilot = c.pilot
+            self.pilot, self.handover = c.pilot, False
         self.last_seq = c.seq
         self.recent.append((c.pilot, c.seq))
         self.command, self.last_valid = c, now
@@ -158,8 +177,9 @@ class Bridge:
         if c.seq <= self.last_control:
             self._refuse("control-replay", f"control seq {c.seq} not after {self.last_control}")
             return False
-        if abs(now - c.stamp) > self.cfg.max_control_age_s:
-            self._refuse("control-stale", f"control {now - c.stamp:.1f} s off the bridge's clock")
+        if abs(now - c.stamp) > self.cfg.max_control_age_s or abs(now - c.seq / 1e9) > self.cfg.max_control_age_s:
+            self._refuse("control-stale", f"control {now - c.stamp:.1f} s (seq {now - c.seq / 1e9:.3g} s) off "
+                                          "the bridge's clock")
             return False
         self.last_control = c.seq
         a = c.action
@@ -179,6 +199,8 @@ class Bridge:
         elif a == "land":
             self._request_mode("land")
             self.state, self.hold_reason = "failsafe", "land"
+        elif a == "handover":
+            self.handover = True  # the next new pilot's first valid command takes over
         return True
 
     # -- the safety state machine -------------------------------------------

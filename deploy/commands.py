@@ -9,8 +9,11 @@ from typing import Optional
 
 import typer
 
-from navctl.clikit import (ConnectOpt, ZenohConfigOpt, command_group, default_connect, fail, stop_on_signals,
-                           write_json)
+from navctl.clikit import (ConnectOpt, ZenohConfigOpt, bounded, command_group, default_connect, fail,
+                           stop_on_signals, write_json)
+from navctl.common.limits import within
+from navctl.deploy.safety import BRIDGE_LIMITS as LIMITS
+from navctl.deploy.safety import PILOT_RATE_HZ
 
 deploy_app = command_group("Fly a trained policy: pilot, MAVLink bridge, simulated vehicle, ground control, "
                            "flight recorder.")
@@ -32,9 +35,9 @@ def _session(connect: list[str], listen: list[str], zenoh_config: Optional[Path]
 
 def _xy(text: str, what: str) -> tuple[float, float]:
     try:
-        x, y = (float(v) for v in text.split(","))
+        x, y = (within(what, float(v), -10_000.0, 10_000.0) for v in text.split(","))
     except ValueError:
-        fail(f"{what} must be X,Y in metres, got {text!r}")
+        fail(f"{what} must be X,Y in metres (finite, within 10 km), got {text!r}")
     return x, y
 
 
@@ -53,7 +56,7 @@ def pilot(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
           vehicle: str = VehicleOpt, goal: Optional[str] = typer.Option(None, help="X,Y (m); else from the bus"),
           runtime: str = typer.Option("torch", help="torch, or onnx (onnxruntime, no torch import)"),
           env: str = typer.Option("A", "--env", help="the scene whose size normalises the goal distance"),
-          rate: float = typer.Option(10.0, help="commands per second"),
+          rate: float = bounded(10.0, PILOT_RATE_HZ, help="commands per second"),
           connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
           zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
     """Fly the policy on the vehicle's observations; publish commands."""
@@ -85,14 +88,15 @@ def bridge(vehicle: str = VehicleOpt,
                                                  "device (/dev/ttyACM0)"),
            baud: int = typer.Option(57600, help="serial links only"),
            autopilot: str = typer.Option("auto", help="px4, ardupilot, or auto (from its heartbeat)"),
-           deadman: float = typer.Option(0.5, help="s without a valid command before hold"),
-           failsafe_after: float = typer.Option(3.0, help="s of deadman/fence hold before the mode request"),
+           deadman: float = bounded(0.5, LIMITS["deadman_s"], help="s without a valid command before hold"),
+           failsafe_after: float = bounded(3.0, LIMITS["failsafe_after_s"],
+                                           help="s of deadman/fence hold before the mode request"),
            failsafe_mode: str = typer.Option("loiter", help="loiter or land"),
-           max_speed: float = typer.Option(1.0, help="m/s"),
-           max_yaw_rate: float = typer.Option(60.0, help="deg/s, at most 60"),
-           fence_radius: float = typer.Option(50.0, help="m from home (the first position fix)"),
-           fence_alt: float = typer.Option(10.0, help="m above home"),
-           setpoint_hz: float = typer.Option(20.0, help="setpoint stream rate (>= 10)"),
+           max_speed: float = bounded(1.0, LIMITS["max_speed"], help="m/s"),
+           max_yaw_rate: float = bounded(60.0, LIMITS["max_yaw_rate_deg"], help="deg/s"),
+           fence_radius: float = bounded(50.0, LIMITS["fence_radius"], help="m from home (the first fix)"),
+           fence_alt: float = bounded(10.0, LIMITS["fence_max_alt"], help="m above home"),
+           setpoint_hz: float = bounded(20.0, LIMITS["setpoint_hz"], help="setpoint stream rate"),
            connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
            zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
     """Pilot commands -> MAVLink setpoints, behind the deadman, clamps and
@@ -105,7 +109,7 @@ def bridge(vehicle: str = VehicleOpt,
                        setpoint_hz=setpoint_hz, max_yaw_rate_deg=max_yaw_rate, max_speed=max_speed,
                        fence_radius=fence_radius, fence_max_alt=fence_alt, autopilot=autopilot)
     try:
-        cfg.validate()
+        cfg.validate()   # the hard limits again, for what the flags do not set
         link = M.connect(mavlink, cfg.system, cfg.component, baud)
     except (ValueError, OSError) as e:
         fail(str(e))
@@ -130,9 +134,10 @@ def sim_vehicle(env: str = typer.Option("B", "--env", help="scene: A, B, C or op
                 start: Optional[str] = typer.Option(None, help="X,Y (m) instead"),
                 yaw: Optional[float] = typer.Option(None, help="start heading (rad, ENU)"),
                 goal: Optional[str] = typer.Option(None, help="X,Y (m): for the outcome report"),
-                height: int = typer.Option(36), width: int = typer.Option(64),
-                obs_hz: float = typer.Option(10.0, help="observations per second"),
-                timeout: Optional[float] = typer.Option(None, help="s until the outcome is a timeout"),
+                height: int = bounded(36, (8, 1024)), width: int = bounded(64, (8, 1024)),
+                obs_hz: float = bounded(10.0, (0.0, 100.0, True), help="observations per second"),
+                timeout: Optional[float] = bounded(None, (0.0, 86_400.0, True),
+                                                   help="s until the outcome is a timeout"),
                 connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
                 zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
     """A pybullet vehicle publishing observations like a real one; prints
@@ -145,6 +150,8 @@ def sim_vehicle(env: str = typer.Option("B", "--env", help="scene: A, B, C or op
     if autopilot not in M.DIALECTS:
         fail(f"--autopilot must be px4 or ardupilot, got {autopilot!r}")
     try:
+        if mavlink:
+            M.check_url(mavlink)
         scene = UAVNavEnv(env, height=height, width=width)
         options = {k: v for k, v in (("start", start and _xy(start, "--start")), ("goal", goal and _xy(goal, "--goal")),
                                      ("yaw", yaw)) if v is not None}
@@ -196,7 +203,7 @@ def control(action: str = typer.Argument(..., help="arm, disarm, offboard, hold,
 
 @deploy_app.command("goal")
 def goal_cmd(xy: str = typer.Argument(..., help="X,Y in metres (ENU, the vehicle's local frame)"),
-             vehicle: str = VehicleOpt, timeout_s: float = typer.Option(10.0, "--timeout"),
+             vehicle: str = VehicleOpt, timeout_s: float = bounded(10.0, (0.0, 3600.0, True), "--timeout"),
              connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
     """Give the pilot a new goal (re-sent until its commands carry it)."""
     from navctl.deploy.ground import Ground

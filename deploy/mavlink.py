@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import socket
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,9 +29,44 @@ VELOCITY_YAW_RATE = 1479
 FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in flight (kill)
 
 
+NETWORK_LINKS = ("udpin", "udpout", "udp", "tcp", "tcpin")
+BAUDS = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600, 1000000, 1500000, 2000000, 3000000)
+
+
+def check_url(url: str, baud: int = 57600) -> None:
+    """ValueError for a link that would fail later or, worse, silently: an
+    unknown kind, a bad port, a host that does not resolve (pymavlink's
+    udpout to one runs on sending nothing), a serial device that is not there
+    or no pyserial to open it, a baud rate no serial link uses."""
+    kind, _, rest = url.partition(":")
+    if kind in NETWORK_LINKS:
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"MAVLink link {url!r}: want {kind}:HOST:PORT with a port in 1-65535")
+        try:
+            socket.getaddrinfo(host, int(port))
+        except OSError as e:
+            raise ValueError(f"MAVLink link {url!r}: host {host!r} does not resolve ({e})") from None
+        return
+    device = url.split(",")[0]
+    if not device.startswith("/dev/"):
+        raise ValueError(f"MAVLink link {url!r}: want {', '.join(k + ':HOST:PORT' for k in NETWORK_LINKS)} "
+                         "or a serial device /dev/...")
+    try:
+        import serial  # noqa: F401  (pymavlink opens serial links with pyserial)
+    except ImportError:
+        raise ValueError("serial links need pyserial (a navctl dependency: reinstall navctl)") from None
+    if not os.path.exists(device):
+        raise ValueError(f"MAVLink link {url!r}: no such serial device")
+    if baud not in BAUDS:
+        raise ValueError(f"baud {baud} is not a serial rate ({', '.join(map(str, BAUDS))})")
+
+
 def connect(url: str, system: int, component: int, baud: int = 57600) -> mavutil.mavfile:
     """A pymavlink connection: `udpin:HOST:PORT` (listen), `udpout:HOST:PORT`
-    (send to), `tcp:HOST:PORT` or a serial device such as /dev/ttyACM0."""
+    (send to), `tcp:HOST:PORT` or a serial device such as /dev/ttyACM0,
+    checked first (`check_url`)."""
+    check_url(url, baud)
     return mavutil.mavlink_connection(url, source_system=system, source_component=component, baud=baud)
 
 

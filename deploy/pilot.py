@@ -32,10 +32,13 @@ from navctl.common import protocol as P
 from navctl.common.acting import Acting
 from navctl.common.config import TrainConfig
 from navctl.common.envconfig import EnvConfig
+from navctl.common.limits import within
 from navctl.common.scenes import build_scene
 from navctl.deploy.mavlink import wrap
+from navctl.deploy.safety import PILOT_RATE_HZ
 
 _ENV = EnvConfig()
+GOAL_CLOCK_S = 60.0  # a goal's sequence (its sender's clock) may differ from ours by this much
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,11 @@ class PilotConfig:
     arrival_radius: float = _ENV.arrival_radius
     max_obs_age: float = 0.3                # s: an older observation is stale
     window_gap: float = 1.5                 # s: a longer gap between decisions restarts the window
+
+    def validate(self) -> None:
+        """A command stream the bridge's deadman accepts (it holds after 0.5 s
+        by default) and no flood."""
+        within("the pilot's rate (Hz)", self.rate_hz, *PILOT_RATE_HZ)
 
 
 def load_policy(path: Path, runtime: str = "torch") -> tuple[Acting, TrainConfig, int]:
@@ -98,6 +106,7 @@ class PilotCore:
     """Observation + goal -> decision, the same online and in replay."""
 
     def __init__(self, agent: Acting, cfg: TrainConfig, pilot: PilotConfig):
+        pilot.validate()
         self.agent, self.cfg, self.p = agent, cfg, pilot
         self.decisions = 0
         self.window_open = False
@@ -178,6 +187,9 @@ class Pilot:
             g = P.decode(sample.payload.to_bytes(), "goal")
             if g.vehicle != self.vehicle or g.seq <= self.goal_seq:
                 raise P.ProtocolError(f"goal {g.seq} of {g.vehicle!r} is not a new goal for {self.vehicle!r}")
+            # the seq is the sender's clock (ns): a far-future one would make every later goal "old"
+            if abs(g.seq / 1e9 - time.time()) > GOAL_CLOCK_S or max(abs(g.x), abs(g.y)) > 10_000:
+                raise P.ProtocolError(f"goal {g.seq} at ({g.x:g}, {g.y:g}): off this clock or beyond 10 km")
         except P.ProtocolError as e:
             self.rejections.add(e)
             return

@@ -128,3 +128,63 @@ def test_help_lists_every_command_with_its_summary_unbroken():
     assert any("fly " in line and "simulated sensors -> bus -> pilot -> bus -> bridge -> MAVLink" in line
                for line in listing("deploy"))
     assert any("each logging to ROOT/NAME.log" in line for line in listing("experiment", "run"))
+
+
+# -- flags that would switch safety off ----------------------------------------
+
+_BRIDGE = ["deploy", "bridge", "--vehicle", "v1", "--mavlink", "udpout:127.0.0.1:9"]
+UNSAFE_FLAGS = [  # each once let a process start unsafe, divide by zero or flood
+    (_BRIDGE + ["--max-speed", "nan"], "--max-speed must lie in [0, 3], got nan"),
+    (_BRIDGE + ["--max-speed", "inf"], "--max-speed must lie in [0, 3], got inf"),
+    (_BRIDGE + ["--max-speed", "50"], "--max-speed must lie in [0, 3]"),
+    (_BRIDGE + ["--deadman", "nan"], "--deadman must lie in (0, 2]"),
+    (_BRIDGE + ["--deadman", "inf"], "--deadman must lie in (0, 2]"),
+    (_BRIDGE + ["--deadman", "-1"], "--deadman must lie in (0, 2]"),
+    (_BRIDGE + ["--setpoint-hz", "nan"], "--setpoint-hz must lie in [10, 100]"),
+    (_BRIDGE + ["--setpoint-hz", "inf"], "--setpoint-hz must lie in [10, 100]"),
+    (_BRIDGE + ["--fence-radius", "nan"], "--fence-radius must lie in (0, 1000]"),
+    (_BRIDGE + ["--fence-alt", "1e9"], "--fence-alt must lie in (0, 120]"),
+    (_BRIDGE + ["--max-yaw-rate", "90"], "--max-yaw-rate must lie in (0, 60]"),
+    (_BRIDGE + ["--failsafe-after", "nan"], "--failsafe-after must lie in (0, 30]"),
+    (["deploy", "bridge", "--vehicle", "v1", "--mavlink", "udpout:127.0.0.1:0"], "a port in 1-65535"),
+    (["deploy", "bridge", "--vehicle", "v1", "--mavlink", "/dev/navctl-no-such-tty"], "no such serial device"),
+    (["deploy", "bridge", "--vehicle", "v1", "--mavlink", "carrier-pigeon"], "or a serial device"),
+    (["deploy", "pilot", "-c", "x", "--vehicle", "v1", "--rate", "0"], "--rate must lie in (2, 50], got 0"),
+    (["deploy", "pilot", "-c", "x", "--vehicle", "v1", "--rate", "-1"], "--rate must lie in (2, 50]"),
+    (["deploy", "pilot", "-c", "x", "--vehicle", "v1", "--rate", "nan"], "--rate must lie in (2, 50]"),
+    (["deploy", "sim-vehicle", "--vehicle", "v1", "--obs-hz", "0"], "--obs-hz must lie in (0, 100], got 0"),
+    (["deploy", "sim-vehicle", "--vehicle", "v1", "--obs-hz", "inf"], "--obs-hz must lie in (0, 100]"),
+    (["deploy", "sim-vehicle", "--vehicle", "v1", "--mavlink", "udpin:127.0.0.1:70000"], "a port in 1-65535"),
+    (["deploy", "goal", "nan,3", "--vehicle", "v1"], "finite, within 10 km"),
+    (["actors", "--n", "100000"], "--n must lie in [1, 128]"),
+    (["train", "--out", "x", "--actors", "0"], "--actors must lie in [1, 128]"),
+    (["learner", "up", "--out", "x", "--checkpoint-every", "nan"], "--checkpoint-every must lie in [1, 86400]"),
+    (["status", "--wait", "inf"], "--wait must lie in [0.5, 600]"),
+]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("args,words", UNSAFE_FLAGS, ids=[" ".join(a[-2:]) for a, _ in UNSAFE_FLAGS])
+def test_flags_that_would_switch_safety_off_are_refused_in_one_line(args, words):
+    """Parsed by navctl's own command line in this process (a subprocess each
+    would take minutes): exit 2, one line naming the flag and its range, and
+    nothing started (a bridge that started would wait for MAVLink here)."""
+    from typer.testing import CliRunner
+
+    from navctl.cli import app
+
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and words in lines[0], result.stderr
+
+
+def test_the_bridges_limits_hold_without_the_command_line():
+    """A BridgeConfig built in code goes through the same hard limits."""
+    from navctl.deploy.bridge import BridgeConfig
+
+    for field, value in (("max_speed", float("nan")), ("deadman_s", float("inf")), ("setpoint_hz", 1e6),
+                         ("max_clock_skew_s", -1.0)):
+        with pytest.raises(ValueError, match=f"{field} must lie in"):
+            BridgeConfig(**{field: value}).validate()
+    BridgeConfig().validate()

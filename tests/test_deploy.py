@@ -214,12 +214,20 @@ def test_every_bad_command_is_refused_and_counted_and_the_bridge_goes_on(session
         "out-of-order": cmd(3, t),
         "stale": cmd(6, t - 1.0),
         "future": cmd(6, t + 5.0),
+        "seq-jump": cmd(2 ** 63 - 1, t),                      # once adopted: every later command "out of order"
+        "other-pilot": cmd(6, t, pilot="intruder"),          # a new pilot id took over the bridge for good
     }
     for reason, payload in bad.items():
         assert not b.handle("command", payload, t), reason
-    assert b.handle("command", cmd(6, t, pilot="p2"), t)      # a restarted pilot: its own sequence
-    assert not b.handle("command", cmd(9, t, pilot="p1"), t)  # the old one is retired
-    assert dict(b.rejects) == {k: 1 for k in bad} | {"retired-pilot": 1}
+    assert b.handle("command", cmd(6, t), t)                  # the flying pilot goes on
+    # a control seq 2^63-1 (the sender's clock in ns) made every later ground order a replay
+    assert not b.handle("control", ctl("handover", t, seq=2 ** 63 - 1), t)
+    assert b.handle("control", ctl("handover", t), t)         # with the ground's consent...
+    assert b.handle("command", cmd(0, t, pilot="p2"), t)      # ...a restarted pilot takes over, its own sequence
+    assert not b.handle("command", cmd(9, t, pilot="p1"), t)  # and the old one is retired
+    assert not b.handle("command", cmd(1, t, pilot="p3"), t)  # one handover, one takeover
+    assert dict(b.rejects) == ({k: 1 for k in bad} | {"retired-pilot": 1, "control-stale": 1}
+                               | {"other-pilot": 2})
     assert b.state == "active" and b.handle("command", cmd(7, t, pilot="p2", yaw_rate=-10.0), t)
     b.tick(t + 0.05)
     assert autopilot.latest_setpoint().yaw_rate == pytest.approx(math.radians(10.0), rel=1e-6)
@@ -352,7 +360,9 @@ def test_pilot_flies_as_in_evaluation_and_holds_on_bad_observations(session, fre
         return clock[0] + 0.5
 
     assert feed(obs_msg(0, now())).reason == "no-goal"
-    session.put(keys.goal, P.encode(P.Goal(VEHICLE, 1, now(), 30.0, 5.0)))
+    # a goal whose seq (its sender's ns clock) is 2^63-1 would make every later goal "old": refused
+    session.put(keys.goal, P.encode(P.Goal(VEHICLE, 2 ** 63 - 1, now(), 1.0, 1.0)))
+    session.put(keys.goal, P.encode(P.Goal(VEHICLE, time.time_ns(), now(), 30.0, 5.0)))
     time.sleep(0.1)
     # good observations, one per decision: the same decisions as an Agent acting in evaluation
     twin = checkpoint.load_agent(fresh_checkpoint)
@@ -381,7 +391,7 @@ def test_pilot_flies_as_in_evaluation_and_holds_on_bad_observations(session, fre
     assert not feed(obs_msg(0, now())).hold            # a restarted sensor counts from 0: still newer
     assert feed(obs_msg(30, clock[0] - 1.0), advance=0.2).reason == "bad-observation"  # an old one replayed
     assert feed(obs_msg(23, now(), position=(29.5, 5.0))).reason == "arrived"
-    assert pilot.rejections.count == 3
+    assert pilot.rejections.count == 4
     seqs = [c.seq for c in got]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     pilot.close()
