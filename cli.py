@@ -12,7 +12,7 @@ from typing import Optional
 
 import typer
 
-from navctl.clikit import ConnectOpt, ZenohConfigOpt, bounded, command_group
+from navctl.clikit import ConnectOpt, InsecureOpt, ZenohConfigOpt, bounded, command_group
 from navctl.clikit import default_connect as _default_connect
 from navctl.clikit import fail as _fail
 from navctl.clikit import say_error
@@ -370,14 +370,15 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
                local_actors: int = bounded(0, (0, MAX_LOCAL_ACTORS), "--local-actors",
                                                 help="actor processes you run on this host beside it "
                                                      "(`navctl actors`), so its threads leave them cores"),
-               sets: list[str] = SetOpt) -> None:
+               insecure: bool = InsecureOpt, sets: list[str] = SetOpt) -> None:
     """Serve a run: take experience from any number of actors, update, publish
     weights, checkpoint; until its env-step budget or SIGINT/SIGTERM."""
     import zenoh
 
     from navctl.common import checkpoint
     from navctl.common import protocol as P
-    from navctl.learner.service import Learner, LearnerOptions
+    from navctl.common.bus import Exposed, session_config
+    from navctl.learner.service import LEARNER_EXPOSES, Learner, LearnerOptions
 
     try:
         P.check_name("run", run)
@@ -392,10 +393,12 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
         listen = ["tcp/127.0.0.1:7447"]
     opts = LearnerOptions(run=run, out=out, listen=listen, connect=connect, zenoh_config=zenoh_config,
                           resume=resume, free_running=free_running, publish_every=publish_every,
-                          max_policy_lag=max_policy_lag, checkpoint_every_s=checkpoint_every, device=device)
+                          max_policy_lag=max_policy_lag, checkpoint_every_s=checkpoint_every, device=device,
+                          insecure=insecure)
     try:
+        session_config("peer", listen, connect, zenoh_config, insecure=insecure, exposes=LEARNER_EXPOSES)
         Learner(cfg, opts, env, seed, typer.echo).run(stop=stop.is_set)
-    except checkpoint.CheckpointError as e:
+    except (checkpoint.CheckpointError, Exposed) as e:
         _fail(str(e))
     except zenoh.ZError as e:
         _fail(f"cannot open the bus: {e}")
@@ -409,7 +412,8 @@ def actors_cmd(n: int = bounded(2, (1, MAX_LOCAL_ACTORS), "--n", help="training 
                zenoh_config: Optional[Path] = ZenohConfigOpt, seed: int = typer.Option(0),
                prefix: Optional[str] = typer.Option(None, help="actor id prefix (default: this host's name)"),
                evaluators: bool = typer.Option(True, help="also run one evaluation actor per scene "
-                                                          "(keep it on one host only)")) -> None:
+                                                          "(keep it on one host only)"),
+               insecure: bool = InsecureOpt) -> None:
     """Supervise N actor processes: spawned, restarted with backoff when they
     die, all stopped cleanly on SIGINT/SIGTERM."""
     import re
@@ -417,9 +421,10 @@ def actors_cmd(n: int = bounded(2, (1, MAX_LOCAL_ACTORS), "--n", help="training 
 
     import zenoh
 
+    from navctl.actors.actor import ACTOR_EXPOSES
     from navctl.actors.supervisor import Supervisor, actor_specs
     from navctl.common import protocol as P
-    from navctl.common.bus import session_config
+    from navctl.common.bus import Exposed, session_config
 
     envs = _envs(env, n)
     connect = _default_connect(connect, zenoh_config)
@@ -427,14 +432,15 @@ def actors_cmd(n: int = bounded(2, (1, MAX_LOCAL_ACTORS), "--n", help="training 
     try:
         P.check_name("run", run)
         P.check_name("actor", f"{prefix}-{n}")
-        session_config("peer", connect=connect, config_file=zenoh_config)   # here, not in N restarting children
-    except P.ProtocolError as e:
+        # here, not in N restarting children
+        session_config("peer", connect=connect, config_file=zenoh_config, insecure=insecure, exposes=ACTOR_EXPOSES)
+    except (P.ProtocolError, Exposed) as e:
         _fail(str(e))
     except zenoh.ZError as e:
         _fail(f"bad bus options: {e}")
     stop = _stop_on_signals()
     specs = actor_specs(run, envs, n, seed, connect, str(zenoh_config) if zenoh_config else None,
-                        evaluators, prefix)
+                        evaluators, prefix, insecure)
     typer.echo(f"supervising {len(specs)} actor(s) of run {run!r} on {', '.join(envs)} -> "
                f"{', '.join(connect) or zenoh_config}")
     Supervisor(specs, typer.echo).run(stop)
@@ -446,7 +452,8 @@ def status(run: str = RunOpt,
                                              "tcp/127.0.0.1:7447, or the --zenoh-config file's)"),
            zenoh_config: Optional[Path] = ZenohConfigOpt,
            wait: float = bounded(3.0, (0.5, 600.0), help="seconds to listen for status and stats"),
-           as_json: bool = typer.Option(False, "--json", help="print one JSON object")) -> None:
+           as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+           insecure: bool = InsecureOpt) -> None:
     """The learner (version, updates, replay fill, rates, lost batches, policy
     lag) and every live actor (host, pid, env, steps/s, applied version, restarts)."""
     import time
@@ -455,12 +462,13 @@ def status(run: str = RunOpt,
     import zenoh
 
     from navctl.common import protocol as P
-    from navctl.common.bus import open_session
+    from navctl.common.bus import Exposed, open_session
 
     try:
         keys = P.Keys(run)
-        session = open_session("peer", connect=_default_connect(connect, zenoh_config), config_file=zenoh_config)
-    except P.ProtocolError as e:
+        session = open_session("peer", connect=_default_connect(connect, zenoh_config), config_file=zenoh_config,
+                               insecure=insecure, exposes="forge the status this command shows")
+    except (P.ProtocolError, Exposed) as e:
         _fail(str(e))
     except zenoh.ZError as e:
         _fail(f"cannot open the bus: {e}")
@@ -845,12 +853,13 @@ def plot_attention(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c
 def router(listen: list[str] = typer.Option([], help="endpoint(s) to listen on (default tcp/0.0.0.0:7447, or "
                                                     "the --zenoh-config file's)"),
            connect: list[str] = typer.Option([], help="other routers to link with"),
-           zenoh_config: Optional[Path] = typer.Option(None, help="a Zenoh config file (auth, TLS, ACL)")) -> None:
+           zenoh_config: Optional[Path] = typer.Option(None, help="a Zenoh config file (auth, TLS, ACL)"),
+           insecure: bool = InsecureOpt) -> None:
     """A Zenoh router (a Python session in router mode) for hosts without zenohd."""
     import signal
     import threading
 
-    from navctl.common.bus import open_session
+    from navctl.common.bus import Exposed, open_session
 
     done = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: done.set())
@@ -858,7 +867,10 @@ def router(listen: list[str] = typer.Option([], help="endpoint(s) to listen on (
     if not listen and not zenoh_config:
         listen = ["tcp/0.0.0.0:7447"]
     try:
-        session = open_session("router", listen, connect, zenoh_config)
+        session = open_session("router", listen, connect, zenoh_config, insecure=insecure,
+                               exposes="join every run and vehicle on it: train, steer and command them")
+    except Exposed as e:
+        _fail(str(e))
     except Exception as e:  # zenoh reports bad endpoints and configs as generic errors
         _fail(f"cannot start the router: {e}")
     typer.echo(f"router {session.zid()} listening on {', '.join(listen) or 'its config endpoints'}" +
@@ -868,7 +880,12 @@ def router(listen: list[str] = typer.Option([], help="endpoint(s) to listen on (
 
 
 @app.command("zenoh-config")
-def zenoh_config_cmd(role: str = typer.Option(..., help="router, learner, actor or vehicle"),
+def zenoh_config_cmd(role: str = typer.Option("", help="router, learner, actor, pilot, ground or vehicle"),
+                     deployment: Optional[Path] = typer.Option(None, help="write the whole user/password set "
+                                                               "here: every role, fresh passwords"),
+                     router_host: str = typer.Option("", help="--deployment: where the others reach the router"),
+                     port: int = bounded(7447, (1, 65535), help="--deployment: the router's port"),
+                     listen_host: str = typer.Option("0.0.0.0", help="--deployment: the router's interface"),
                      auth: str = typer.Option("usrpwd", help="usrpwd (user/password) or mtls (certificates)"),
                      run: str = typer.Option("*", help="the run the access rules cover (* = every run)"),
                      endpoint: list[str] = typer.Option([], "--endpoint", help="listen (router) or connect (others)"),
@@ -879,12 +896,26 @@ def zenoh_config_cmd(role: str = typer.Option(..., help="router, learner, actor 
                      cert: str = typer.Option("", help="mtls: this process's certificate"),
                      key: str = typer.Option("", help="mtls: its private key"),
                      out: Optional[Path] = typer.Option(None, "--out", "-o", help="write here (default: print)")) -> None:
-    """A Zenoh config for one role of a secured bus: the router enforces
-    navctl's access rules (actors publish only experience and stats, the
-    learner alone weights, vehicle keys closed to both); pass the file to
-    `--zenoh-config`."""
-    from navctl.common.bus import secure_config
+    """A Zenoh config for one role of a secured bus, or with `--deployment
+    DIR --router-host HOST` the whole user/password set at once: the router
+    enforces navctl's access rules (actors publish only experience and stats,
+    the learner alone weights, vehicle keys closed to both); pass each
+    process its role's file as `--zenoh-config`."""
+    from navctl.common.bus import secure_config, write_deployment
 
+    if deployment is not None:
+        if not router_host or role:
+            _fail("--deployment writes every role: give --router-host (how the others reach the router), "
+                  "not --role")
+        files = write_deployment(deployment, router_host, port, run, listen_host)
+        typer.echo(f"wrote a user/password bus to {deployment} (each file readable by you only):")
+        for name, path in files.items():
+            use = {"users": "the router's user file (router.json5 points at it: keep the two together)",
+                   "router": f"navctl router --zenoh-config {path}  (listens on tcp/{listen_host}:{port})"}
+            typer.echo(f"  {name:<8} {use.get(name, f'--zenoh-config {path}  (connects to {router_host}:{port})')}")
+        return
+    if not role:
+        _fail("give --role (one file) or --deployment (the whole set)")
     try:
         doc = secure_config(role, auth, run, endpoint, user, password, dictionary, ca, cert, key)
     except ValueError as e:

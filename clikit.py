@@ -22,6 +22,8 @@ def command_group(help: str, **kwargs) -> typer.Typer:
 
 ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint(s) to connect to, e.g. tcp/HOST:7447")
 ZenohConfigOpt = typer.Option(None, "--zenoh-config", help="a Zenoh config file (auth, TLS, access control)")
+InsecureOpt = typer.Option(False, "--insecure", help="allow listening on or connecting beyond loopback without "
+                                                     "authentication (anyone on the network may join the bus)")
 
 
 def say_error(message: str) -> None:

@@ -48,6 +48,7 @@ from navctl.common.env import UAVNavEnv
 from navctl.common.rollout import run_episode
 
 WAIT_S = 0.01
+ACTOR_EXPOSES = "send these actors weights (the policy they fly) and flow control"
 
 
 @dataclass
@@ -60,6 +61,7 @@ class ActorSpec:
     seed: int
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     zenoh_config: str | None = None
+    insecure: bool = False        # the user allowed an unauthenticated bus beyond loopback
     role: str = "train"           # or "eval"
     restarts: int = 0
     batch: int = 32               # sub transitions per Experience message (at most P.MAX_BATCH)
@@ -422,7 +424,8 @@ def actor_main(spec: ActorSpec) -> None:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     log = lambda m: print(m, flush=True)  # noqa: E731
     session = open_session("peer", connect=spec.connect,
-                           config_file=Path(spec.zenoh_config) if spec.zenoh_config else None)
+                           config_file=Path(spec.zenoh_config) if spec.zenoh_config else None,
+                           insecure=spec.insecure, exposes=ACTOR_EXPOSES)
     actor = Actor(spec, session, stop, log)
     code = 0
     try:

@@ -85,12 +85,13 @@ class Supervisor:
 
 
 def actor_specs(run: str, envs: list[str], n: int, seed: int, connect: list[str], zenoh_config: str | None,
-                evaluators: bool, prefix: str = "actor") -> list[ActorSpec]:
+                evaluators: bool, prefix: str = "actor", insecure: bool = False) -> list[ActorSpec]:
     """N training actors spread over the scenes (actor i flies envs[i % len]),
     each with its own seed, plus one evaluation actor per scene if asked."""
-    specs = [ActorSpec(run=run, actor=f"{prefix}-{i}", env=envs[i % len(envs)], seed=seed * 1000 + i,
-                       connect=connect, zenoh_config=zenoh_config) for i in range(n)]
+    bus = {"connect": connect, "zenoh_config": zenoh_config, "insecure": insecure}
+    specs = [ActorSpec(run=run, actor=f"{prefix}-{i}", env=envs[i % len(envs)], seed=seed * 1000 + i, **bus)
+             for i in range(n)]
     if evaluators:
-        specs += [ActorSpec(run=run, actor=f"eval-{e}", env=e, seed=seed * 1000 + 999, connect=connect,
-                            zenoh_config=zenoh_config, role="eval") for e in dict.fromkeys(envs)]
+        specs += [ActorSpec(run=run, actor=f"eval-{e}", env=e, seed=seed * 1000 + 999, role="eval", **bus)
+                  for e in dict.fromkeys(envs)]
     return specs

@@ -9,8 +9,8 @@ from typing import Optional
 
 import typer
 
-from navctl.clikit import (ConnectOpt, ZenohConfigOpt, bounded, command_group, default_connect, fail,
-                           stop_on_signals, write_json)
+from navctl.clikit import (ConnectOpt, InsecureOpt, ZenohConfigOpt, bounded, command_group, default_connect,
+                           fail, stop_on_signals, write_json)
 from navctl.common.limits import within
 from navctl.deploy.safety import BRIDGE_LIMITS as LIMITS
 from navctl.deploy.safety import PILOT_RATE_HZ
@@ -21,14 +21,19 @@ VehicleOpt = typer.Option(..., "--vehicle", help="the vehicle's id on the bus")
 ListenOpt = typer.Option([], "--listen", help="Zenoh endpoint(s) to listen on as well")
 
 
-def _session(connect: list[str], listen: list[str], zenoh_config: Optional[Path]):
+def _session(connect: list[str], listen: list[str], zenoh_config: Optional[Path], insecure: bool, exposes: str):
+    """The command's session; refused (one line, exit 2) where it would leave
+    loopback unauthenticated without --insecure (`exposes`: what anyone could
+    then do)."""
     import zenoh
 
-    from navctl.common.bus import open_session
+    from navctl.common.bus import Exposed, open_session
 
     try:
         return open_session("peer", listen, default_connect(connect, zenoh_config) if not listen else connect,
-                            zenoh_config)
+                            zenoh_config, insecure=insecure, exposes=exposes)
+    except Exposed as e:
+        fail(str(e))
     except zenoh.ZError as e:
         fail(f"cannot open the bus: {e}")
 
@@ -58,7 +63,7 @@ def pilot(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
           env: str = typer.Option("A", "--env", help="the scene whose size normalises the goal distance"),
           rate: float = bounded(10.0, PILOT_RATE_HZ, help="commands per second"),
           connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
-          zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+          zenoh_config: Optional[Path] = ZenohConfigOpt, insecure: bool = InsecureOpt) -> None:
     """Fly the policy on the vehicle's observations; publish commands."""
     from navctl.common.checkpoint import CheckpointError
     from navctl.common.scenes import build_scene
@@ -71,7 +76,8 @@ def pilot(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
     except (CheckpointError, ValueError) as e:
         fail(str(e))
     stop = stop_on_signals()
-    session = _session(connect, listen, zenoh_config)
+    session = _session(connect, listen, zenoh_config, insecure, "feed this pilot observations and goals "
+                       "(steering the vehicle) and read its commands")
     core = PilotCore(agent, cfg, PilotConfig(rate_hz=rate, diagonal=scene.diagonal))
     p = Pilot(session, vehicle, core, version, _xy(goal, "--goal") if goal else None, log=typer.echo)
     typer.echo(f"pilot: {cfg.algo.name} v{version} ({runtime}) flying vehicle {vehicle!r}, {rate:g} commands/s")
@@ -98,7 +104,7 @@ def bridge(vehicle: str = VehicleOpt,
            fence_alt: float = bounded(10.0, LIMITS["fence_max_alt"], help="m above home"),
            setpoint_hz: float = bounded(20.0, LIMITS["setpoint_hz"], help="setpoint stream rate"),
            connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
-           zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+           zenoh_config: Optional[Path] = ZenohConfigOpt, insecure: bool = InsecureOpt) -> None:
     """Pilot commands -> MAVLink setpoints, behind the deadman, clamps and
     geofence; ground control -> arming and modes; MAVLink -> telemetry."""
     from navctl.deploy import mavlink as M
@@ -114,7 +120,8 @@ def bridge(vehicle: str = VehicleOpt,
     except (ValueError, OSError) as e:
         fail(str(e))
     stop = stop_on_signals()
-    session = _session(connect, listen, zenoh_config)
+    session = _session(connect, listen, zenoh_config, insecure, "command this vehicle: fly it, arm, disarm, "
+                       "kill it")
     b = Bridge(session, vehicle, link, cfg, log=typer.echo)
     typer.echo(f"bridge: vehicle {vehicle!r} <-> {mavlink}, deadman {deadman:g} s, setpoints {setpoint_hz:g} Hz")
     b.run(stop)
@@ -139,7 +146,7 @@ def sim_vehicle(env: str = typer.Option("B", "--env", help="scene: A, B, C or op
                 timeout: Optional[float] = bounded(None, (0.0, 86_400.0, True),
                                                    help="s until the outcome is a timeout"),
                 connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
-                zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+                zenoh_config: Optional[Path] = ZenohConfigOpt, insecure: bool = InsecureOpt) -> None:
     """A pybullet vehicle publishing observations like a real one; prints
     JSON lines (start, outcome) on stdout."""
     from navctl.common.env import UAVNavEnv
@@ -159,7 +166,8 @@ def sim_vehicle(env: str = typer.Option("B", "--env", help="scene: A, B, C or op
     except ValueError as e:
         fail(str(e))
     stop = stop_on_signals()
-    session = _session(connect, listen, zenoh_config)
+    session = _session(connect, listen, zenoh_config, insecure, "command this simulated vehicle and read what "
+                       "it sees")
     source = (MavlinkAutopilot(M.connect(mavlink, 1, 1), M.DIALECTS[autopilot], log=typer.echo) if mavlink
               else BusInput(session, vehicle, log=typer.echo))
     sim = SimVehicle(session, vehicle, scene, info["position"], info["yaw"], info["goal"], obs_hz)
@@ -177,9 +185,10 @@ def sim_vehicle(env: str = typer.Option("B", "--env", help="scene: A, B, C or op
 
 
 @deploy_app.command()
-def control(action: str = typer.Argument(..., help="arm, disarm, offboard, hold, resume, land or kill"),
+def control(action: str = typer.Argument(..., help="arm, disarm, offboard, hold, resume, land, kill or "
+                                                  "handover (the next new pilot may take over)"),
             vehicle: str = VehicleOpt, connect: list[str] = ConnectOpt,
-            zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+            zenoh_config: Optional[Path] = ZenohConfigOpt, insecure: bool = InsecureOpt) -> None:
     """Send one ground-control order to the vehicle's bridge."""
     from navctl.common import protocol as P
     from navctl.deploy.ground import Ground
@@ -187,7 +196,7 @@ def control(action: str = typer.Argument(..., help="arm, disarm, offboard, hold,
     _check_vehicle(vehicle)
     if action not in P.CONTROL_ACTIONS:
         fail(f"unknown action {action!r}; one of {', '.join(P.CONTROL_ACTIONS)}")
-    session = _session(connect, [], zenoh_config)
+    session = _session(connect, [], zenoh_config, insecure, "forge ground orders for this vehicle")
     g = Ground(session, vehicle)
     reached = g.wait_for_listener("control")
     g.send(action)
@@ -204,13 +213,14 @@ def control(action: str = typer.Argument(..., help="arm, disarm, offboard, hold,
 @deploy_app.command("goal")
 def goal_cmd(xy: str = typer.Argument(..., help="X,Y in metres (ENU, the vehicle's local frame)"),
              vehicle: str = VehicleOpt, timeout_s: float = bounded(10.0, (0.0, 3600.0, True), "--timeout"),
-             connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+             connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt,
+             insecure: bool = InsecureOpt) -> None:
     """Give the pilot a new goal (re-sent until its commands carry it)."""
     from navctl.deploy.ground import Ground
 
     _check_vehicle(vehicle)
     x, y = _xy(xy, "the goal")
-    session = _session(connect, [], zenoh_config)
+    session = _session(connect, [], zenoh_config, insecure, "forge goals for this vehicle")
     g = Ground(session, vehicle)
     taken = g.goal(x, y, timeout_s)
     typer.echo(f"goal ({x:g}, {y:g}) -> {vehicle}: " + ("the pilot steers for it" if taken
@@ -262,14 +272,15 @@ def fly(env: str = typer.Option("B", "--env"), checkpoint_path: Optional[Path] =
 @deploy_app.command("record")
 def record_cmd(vehicle: str = VehicleOpt, out: Path = typer.Option(..., "--out", "-o", help="flight.mcap"),
                seconds: Optional[float] = typer.Option(None, help="stop after this long (default: Ctrl-C)"),
-               connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt) -> None:
+               connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt,
+               insecure: bool = InsecureOpt) -> None:
     """Record the vehicle's observations, commands, control, telemetry and
     bridge events to MCAP (Foxglove opens it)."""
     from navctl.deploy.recorder import Recorder
 
     _check_vehicle(vehicle)
     stop = stop_on_signals()
-    session = _session(connect, [], zenoh_config)
+    session = _session(connect, [], zenoh_config, insecure, "forge what this recorder logs")
     rec = Recorder(session, vehicle, out, typer.echo)
     typer.echo(f"recording vehicle {vehicle!r} to {out}")
     stop.wait(seconds)

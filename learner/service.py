@@ -52,6 +52,8 @@ from navctl.learner.ingest import MAX_ACTORS, Ingest, RateLimiter
 from navctl.learner.metrics import Metrics, RecentRate, evaluated_boundaries
 
 FREE_CREDIT = 1_000_000  # what "no limit" looks like to an actor
+LEARNER_EXPOSES = ("feed this learner experience, read its weights, and send its actors forged weights "
+                   "(on an open bus nothing tells the real learner from a stranger)")
 
 
 @dataclass
@@ -75,6 +77,7 @@ class LearnerOptions:
     per_actor_batches: int = 256        # of it from one actor id (its credit keeps an honest one far below)
     slack: int = 500                    # transitions inserts may run ahead of updates (and back)
     device: str = "cpu"
+    insecure: bool = False              # the user allowed an unauthenticated bus beyond loopback
 
 
 class Learner:
@@ -335,7 +338,8 @@ class Learner:
         from navctl.common.bus import open_session
 
         opts, c = self.opts, self.algo.counters
-        session = open_session("peer", opts.listen, opts.connect, opts.zenoh_config)
+        session = open_session("peer", opts.listen, opts.connect, opts.zenoh_config, insecure=opts.insecure,
+                               exposes=LEARNER_EXPOSES)
         metrics = Metrics(opts.out, total=self.cfg.total_steps, log=self.log)
         self.weights_pub = session.declare_publisher(self.keys.weights, **P.zenoh_qos("weights"))
         status_pub = session.declare_publisher(self.keys.learner_status, **P.zenoh_qos("learner_status"))

@@ -6,7 +6,9 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import tempfile
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -267,3 +269,91 @@ def test_a_liar_with_an_actors_credentials_changes_nothing(tmp_path, router):
                 p.wait(60)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def test_zenoh_config_deployment_makes_the_whole_secured_set(tmp_path):
+    """`navctl zenoh-config --deployment` in one command: fresh passwords per
+    role, files only their owner reads, a router that admits each role to
+    its part only and refuses a wrong password."""
+    import stat
+
+    port = free_tcp_endpoint().rsplit(":", 1)[1]
+    d = tmp_path / "bus"
+    proc = subprocess.run([NAVCTL, "zenoh-config", "--deployment", str(d), "--router-host", "127.0.0.1",
+                           "--listen-host", "127.0.0.1", "--port", port], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    files = {p.stem: p for p in d.iterdir()}
+    assert set(files) == {"users", "router", "learner", "actor", "pilot", "ground", "vehicle"}
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in files.values())
+    passwords = [line.split(":", 1)[1] for line in files["users"].read_text().splitlines()]
+    assert len(set(passwords)) == 5 and all(len(p) >= 32 for p in passwords)
+    router = subprocess.Popen([NAVCTL, "router", "--zenoh-config", str(files["router"])], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        assert "listening on" in router.stdout.readline()
+        keys = P.Keys("dep")
+        learner, actor = (open_session(config_file=files[r]) for r in ("learner", "actor"))
+        experience, weights = collect(learner, keys.experience_all), collect(open_session(
+            config_file=files["actor"]), keys.weights)
+        time.sleep(1.0)
+        actor.put(keys.experience("a-0"), b"exp")
+        actor.put(keys.weights, b"forged weights")
+        deadline = time.time() + 5
+        while time.time() < deadline and not experience:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert experience == [b"exp"] and weights == []
+        wrong = json.loads(files["actor"].read_text())
+        wrong["transport"]["auth"]["usrpwd"]["password"] = "guessed"
+        (tmp_path / "wrong.json5").write_text(json.dumps(wrong))
+        with pytest.raises(zenoh.ZError):
+            open_session(config_file=tmp_path / "wrong.json5")
+    finally:
+        router.terminate()
+        router.wait(timeout=20)
+
+
+EXPOSED = [  # beyond loopback without authentication: refused before anything starts
+    (["learner", "up", "--run", "r", "--out", "OUT", "--listen", "tcp/0.0.0.0:7447"], "feed this learner experience"),
+    (["actors", "--n", "1", "--run", "r", "--connect", "tcp/192.0.2.1:7447"], "send these actors weights"),
+    (["router"], "join every run and vehicle"),
+    (["status", "--run", "r", "--connect", "tcp/192.0.2.1:7447"], "forge the status"),
+    (["deploy", "bridge", "--vehicle", "v1", "--mavlink", "udpout:127.0.0.1:9", "--listen", "tcp/0.0.0.0:7448"],
+     "command this vehicle"),
+    (["deploy", "control", "hold", "--vehicle", "v1", "--connect", "tcp/192.0.2.1:7447"], "forge ground orders"),
+]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("args,words", EXPOSED, ids=[a[0] if a[0] != "deploy" else a[1] for a, _ in EXPOSED])
+def test_an_unauthenticated_bus_beyond_loopback_needs_insecure(tmp_path, args, words):
+    """The command line refuses, in one line naming what anyone on the network
+    could do; nothing listens, nothing connects (192.0.2.0/24 is TEST-NET-1)."""
+    from typer.testing import CliRunner
+
+    from navctl.cli import app
+
+    result = CliRunner().invoke(app, [str(tmp_path / "out") if a == "OUT" else a for a in args])
+    lines = result.stderr.strip().splitlines()
+    assert result.exit_code == 2 and len(lines) == 1, result.output
+    assert "without authentication" in lines[0] and words in lines[0] and "--insecure" in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_bus_rule_itself():
+    """Loopback needs nothing; beyond it, a user/password or mTLS config (or
+    `insecure`) does; a peer told nothing to listen on listens on loopback
+    only, not on every interface as Zenoh would."""
+    from navctl.common.bus import Exposed, session_config
+
+    cfg = session_config("peer", connect=["tcp/127.0.0.1:7447"])
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    for kwargs in ({"listen": ["tcp/0.0.0.0:7447"]}, {"connect": ["tcp/192.0.2.1:7447"]},
+                   {"listen": ["tcp/[::]:7447"]}, {"mode": "router"}, {"multicast": True}):
+        with pytest.raises(Exposed):
+            session_config(**kwargs)
+        session_config(**kwargs, insecure=True)
+    secured = json.dumps(secure_config("actor", "usrpwd", endpoints=["tcp/192.0.2.1:7447"], password="x"))
+    path = Path(tempfile.mkdtemp()) / "actor.json5"
+    path.write_text(secured)
+    session_config(config_file=path)  # authenticated: allowed beyond loopback
