@@ -27,10 +27,9 @@ and without such a one the newcomer is refused (reason "quota").
 from __future__ import annotations
 
 import time
+from array import array
 from dataclasses import dataclass, field
 from typing import Callable
-
-import numpy as np
 
 from navctl.common.protocol import Experience, ProtocolError
 from navctl.learner.contract import Contract
@@ -44,25 +43,26 @@ AGE_OUT_S = 60.0   # an actor not heard for this long may be forgotten
 
 class IdRing:
     """Actor observation id -> replay index for the newest `ID_MEMORY` ids
-    (an incarnation numbers its observations 0, 1, 2, ...): fixed memory."""
+    (an incarnation numbers its observations 0, 1, 2, ...): fixed memory,
+    16 bytes a slot (`array`, whose single items read faster than numpy's)."""
 
     def __init__(self) -> None:
-        self.oid = np.full(ID_MEMORY, -1, np.int64)
-        self.index = np.zeros(ID_MEMORY, np.int64)
+        self.oid = array("q", [-1]) * ID_MEMORY
+        self.index = array("q", [0]) * ID_MEMORY
 
     def get(self, oid: int) -> int | None:
         j = oid % ID_MEMORY
-        return int(self.index[j]) if self.oid[j] == oid else None
+        return self.index[j] if self.oid[j] == oid else None
 
     def __contains__(self, oid: int) -> bool:
-        return bool(self.oid[oid % ID_MEMORY] == oid)
+        return self.oid[oid % ID_MEMORY] == oid
 
     def __setitem__(self, oid: int, index: int) -> None:
         j = oid % ID_MEMORY
         self.oid[j], self.index[j] = oid, index
 
     def __getitem__(self, oid: int) -> int:
-        return int(self.index[oid % ID_MEMORY])
+        return self.index[oid % ID_MEMORY]
 
 
 @dataclass

@@ -74,7 +74,7 @@ class LearnerOptions:
     expect_evaluator: bool = False      # one per scene, awaited even if not seen yet (local actors)
     queue_batches: int = 2_048
     inbox_bytes: int = 256 * 2 ** 20    # experience waiting for the inserter, all actors together
-    per_actor_batches: int = 256        # of it from one actor id (its credit keeps an honest one far below)
+    per_actor_batches: int = 1_024      # of it from one actor id: half the queue (credit keeps an honest one far below)
     slack: int = 500                    # transitions inserts may run ahead of updates (and back)
     device: str = "cpu"
     insecure: bool = False              # the user allowed an unauthenticated bus beyond loopback

@@ -202,7 +202,7 @@ def test_sequence_leaps_are_refused_and_tracks_are_bounded():
     huge.master_obs, huge.master_next = huge.master_obs + 10 ** 15, huge.master_next + 10 ** 15
     assert ingest.insert(huge, 0) == 2
     ids = ingest.actors["newcomer"].ids
-    assert ids.oid.nbytes + ids.index.nbytes == 16 * ID_MEMORY
+    assert (len(ids.oid) * ids.oid.itemsize + len(ids.index) * ids.index.itemsize) == 16 * ID_MEMORY
 
 
 @pytest.mark.parametrize("actors", [1, 4])
