@@ -286,7 +286,7 @@ def train(algo: str = AlgoOpt,
           actors: int = bounded(2, (1, MAX_LOCAL_ACTORS), "--actors", help="actor processes on this machine"),
           serial: bool = typer.Option(False, "--serial", help="Algorithm 1 in this one process, no bus"),
           free_running: bool = typer.Option(False, help="update as fast as possible (no insert ratio)"),
-          threads: Optional[int] = typer.Option(None, "--threads", min=1, help="the learner's torch threads "
+          threads: Optional[int] = bounded(None, (1, 1024), "--threads", help="the learner's torch threads "
                                                 "(default: the cores less the actor processes started "
                                                 "beside it, at least 1; with --serial every core)"),
           device: str = typer.Option("cpu", help="torch device of the updates (cuda on a GPU host)"),
@@ -365,7 +365,7 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
                max_policy_lag: int = typer.Option(5000, min=0, help="drop batches acted this many versions ago"),
                checkpoint_every: float = bounded(300.0, (1.0, 86_400.0), help="seconds between checkpoints"),
                device: str = typer.Option("cpu", help="torch device of the updates (cuda on a GPU host)"),
-               threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads (default: the "
+               threads: Optional[int] = bounded(None, (1, 1024), "--threads", help="torch threads (default: the "
                                                      "cores less --local-actors, at least 1)"),
                local_actors: int = bounded(0, (0, MAX_LOCAL_ACTORS), "--local-actors",
                                                 help="actor processes you run on this host beside it "
@@ -575,7 +575,7 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
                   seconds: float = bounded(5.0, (0.1, 3600.0), help="seconds per round"),
                   rounds: int = typer.Option(3, min=1, help="rounds per code tree and variant, interleaved"),
                   device: str = typer.Option("cpu", help="cpu or cuda"),
-                  threads: Optional[int] = typer.Option(None, "--threads", min=1, help="torch threads (default: "
+                  threads: Optional[int] = bounded(None, (1, 1024), "--threads", help="torch threads (default: "
                                                         "what `navctl train`'s learner takes on this machine)"),
                   against: Optional[Path] = typer.Option(None, "--against", help="another checkout of navctl "
                                                          "(e.g. `git worktree add /tmp/base main`): its paper "
@@ -726,7 +726,7 @@ def bench_transport(actors: str = typer.Option("1,2,4", help="receiver counts fo
 @bench_app.command("system")
 def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Option("1,2,4"),
                  seconds: float = bounded(60.0, (0.1, 3600.0), help="per actor count"), variant: str = VariantOpt,
-                 threads: Optional[int] = typer.Option(None, "--threads", min=1, help="the learner's torch threads "
+                 threads: Optional[int] = bounded(None, (1, 1024), "--threads", help="the learner's torch threads "
                                                        "(default: as `navctl train` decides for each count)"),
                  sets: list[str] = SetOpt,
                  json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
@@ -1004,7 +1004,7 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="runs trained at the same time, "
                                             "each logging to ROOT/NAME.log"),
                    episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene"),
-                   hours: Optional[float] = typer.Option(None, min=0.0001, help="wall-clock limit: then every run "
+                   hours: Optional[float] = bounded(None, (0.0, 10_000.0, True), help="wall-clock limit: then every run "
                                                          "checkpoints and stops, as on Ctrl-C"),
                    record: Path = RecordOpt, carry: Path = CarryOpt,
                    pack: bool = typer.Option(False, "--pack", help="when the runs stop or finish, pack the "

@@ -139,7 +139,7 @@ def sim_vehicle(env: str = typer.Option("B", "--env", help="scene: A, B, C or op
                 autopilot: str = typer.Option("px4", help="px4 or ardupilot conventions"),
                 seed: int = typer.Option(0, help="start and goal as the env's episode of this seed"),
                 start: Optional[str] = typer.Option(None, help="X,Y (m) instead"),
-                yaw: Optional[float] = typer.Option(None, help="start heading (rad, ENU)"),
+                yaw: Optional[float] = bounded(None, (-4.0, 4.0), help="start heading (rad, ENU)"),
                 goal: Optional[str] = typer.Option(None, help="X,Y (m): for the outcome report"),
                 height: int = bounded(36, (8, 1024)), width: int = bounded(64, (8, 1024)),
                 obs_hz: float = bounded(10.0, (0.0, 100.0, True), help="observations per second"),
@@ -271,7 +271,8 @@ def fly(env: str = typer.Option("B", "--env"), checkpoint_path: Optional[Path] =
 
 @deploy_app.command("record")
 def record_cmd(vehicle: str = VehicleOpt, out: Path = typer.Option(..., "--out", "-o", help="flight.mcap"),
-               seconds: Optional[float] = typer.Option(None, help="stop after this long (default: Ctrl-C)"),
+               seconds: Optional[float] = bounded(None, (0.0, 7 * 86_400.0, True),
+                                                  help="stop after this long (default: Ctrl-C)"),
                connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt,
                insecure: bool = InsecureOpt) -> None:
     """Record the vehicle's observations, commands, control, telemetry and

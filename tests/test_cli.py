@@ -160,6 +160,10 @@ UNSAFE_FLAGS = [  # each once let a process start unsafe, divide by zero or floo
     (["train", "--out", "x", "--actors", "0"], "--actors must lie in [1, 128]"),
     (["learner", "up", "--out", "x", "--checkpoint-every", "nan"], "--checkpoint-every must lie in [1, 86400]"),
     (["status", "--wait", "inf"], "--wait must lie in [0.5, 600]"),
+    (["train", "--out", "x", "--threads", "0"], "--threads must lie in [1, 1024]"),
+    (["experiment", "run", "--hours", "nan"], "--hours must lie in (0, 10000]"),
+    (["deploy", "sim-vehicle", "--vehicle", "v1", "--yaw", "nan"], "--yaw must lie in [-4, 4]"),
+    (["deploy", "record", "--vehicle", "v1", "--out", "f.mcap", "--seconds", "nan"], "--seconds must lie in"),
 ]
 
 
