@@ -85,10 +85,10 @@ class VersionGate:
     """Which learner an actor follows, and which of its versions are plausible.
 
     Versions are ordered within one learner incarnation (the id its weights
-    and status carry). The actor follows the first incarnation it hears, and
-    another only after the learner's liveliness token went and came back (a
-    restarted learner, perhaps resumed from an older checkpoint, is followed
-    at whatever version it has). Within the incarnation, a version may lead
+    and status carry). The actor follows the first incarnation whose weights
+    load, and another only after the learner's liveliness token went and
+    came back (a restarted learner, perhaps resumed from an older checkpoint,
+    is followed at whatever version it has; the same one back ends the wait). Within the incarnation, a version may lead
     the newest one seen by at most what a learner could reach since
     (`MAX_VERSION_RATE` per second, `VERSION_SLACK_S` of slack): a stranger's
     far-future version cannot pin the actor."""
@@ -113,7 +113,8 @@ class VersionGate:
     def seen(self, learner: str, version: int) -> None:
         """A message of `learner` at `version` passed `check` and was used."""
         if learner != self.learner:
-            self.learner, self.version, self.relearn = learner, -1, False
+            self.learner, self.version = learner, -1
+        self.relearn = False
         if version >= self.version:
             self.version, self.at = version, self.clock()
 

@@ -91,7 +91,6 @@ class Ingest:
     def __init__(self, replay: Replay, contract: Contract, max_policy_lag: int | None = None,
                  clock: Callable[[], float] = time.monotonic):
         self.replay, self.contract = replay, contract
-        self.m = contract.n_sub
         self.max_policy_lag = max_policy_lag
         self.clock = clock
         self.actors: dict[str, ActorTrack] = {}

@@ -88,6 +88,10 @@ def test_the_version_gate_follows_one_learner_and_plausible_versions():
     assert gate.learner == "l2" and not gate.relearn
     with pytest.raises(P.ProtocolError, match="not the one followed"):
         gate.check("l1", 10 ** 6)
+    gate.relearn = True               # the token flickered, and the same learner is heard again
+    gate.seen("l2", 4)
+    with pytest.raises(P.ProtocolError, match="not the one followed"):
+        gate.check("stranger", 1)     # the wait is over: no stranger slips in afterwards
 
 
 # -- a hostile peer against a running learner and its actors -----------------
