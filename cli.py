@@ -294,6 +294,7 @@ def train(algo: str = AlgoOpt,
     """Train one algorithm: a learner and N local actor processes over a
     loopback Zenoh bus (no router), or with --serial the one-process loop."""
     from navctl.common import checkpoint
+    from navctl.learner.core import TrainingDiverged
 
     env, seed = _scenes_and_seed(out, resume, env, seed)
     envs = _envs(env, None if serial else actors)
@@ -318,6 +319,14 @@ def train(algo: str = AlgoOpt,
             _train_distributed(cfg, envs, out, seed, resume, actors, free_running, device, stop)
     except checkpoint.CheckpointError as e:
         _fail(str(e))
+    except TrainingDiverged as e:
+        _diverged(e)
+
+
+def _diverged(e: Exception) -> None:
+    """Training that cannot go on (updates keep failing): one line, exit 1."""
+    say_error(f"training stopped: {e}")
+    raise typer.Exit(1)
 
 
 def _train_distributed(cfg, envs: list[str], out: Path, seed: int, resume: bool, n: int, free_running: bool,
@@ -378,6 +387,7 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
     from navctl.common import checkpoint
     from navctl.common import protocol as P
     from navctl.common.bus import Exposed, session_config
+    from navctl.learner.core import TrainingDiverged
     from navctl.learner.service import LEARNER_EXPOSES, Learner, LearnerOptions
 
     try:
@@ -400,6 +410,8 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
         Learner(cfg, opts, env, seed, typer.echo).run(stop=stop.is_set)
     except (checkpoint.CheckpointError, Exposed) as e:
         _fail(str(e))
+    except TrainingDiverged as e:
+        _diverged(e)
     except zenoh.ZError as e:
         _fail(f"cannot open the bus: {e}")
 
