@@ -412,6 +412,20 @@ class Actor:
         self.token.undeclare()
 
 
+def _die_with_supervisor() -> None:
+    """SIGTERM to this actor when its supervisor dies, even by SIGKILL (Linux
+    PR_SET_PDEATHSIG): an orphan would fly on, and the supervisor started
+    again would run a second actor of the same id beside it."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the supervisor's own stop still ends it
+        return
+    if os.getppid() == 1:  # the supervisor died before the signal was armed
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def actor_main(spec: ActorSpec) -> None:
     """Entry point of a spawned actor process. SIGINT/SIGTERM end it cleanly;
     exit code 3 asks the supervisor for a restart (the run's config changed)."""
@@ -423,6 +437,7 @@ def actor_main(spec: ActorSpec) -> None:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    _die_with_supervisor()
     log = lambda m: print(m, flush=True)  # noqa: E731
     session = open_session("peer", connect=spec.connect,
                            config_file=Path(spec.zenoh_config) if spec.zenoh_config else None,

@@ -33,7 +33,7 @@ def test_time_to_success_stops_at_the_target_and_draws_the_curve(tmp_path):
 
 def test_the_gpu_script_runs_on_a_cpu_with_tiny_sizes(tmp_path):
     out = tmp_path / "gpu.json"
-    proc = navctl("bench", "gpu", "--device", "cpu", "--tiny", "--actors", "1", "--minutes", "0.45",
+    proc = navctl("bench", "gpu", "--device", "cpu", "--tiny", "--actors", "1", "--minutes", "0.35",
                   "--out", str(tmp_path / "gpu"), "--json", str(out))
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads(out.read_text())

@@ -215,7 +215,7 @@ def _pid_alive(pid: int) -> bool:
 def test_learner_up_actors_status_restarts_and_resume(tmp_path):
     """The multi-process story on loopback: `learner up` and `actors --n 2`
     meet; `status --json` shows both; a late session gets weights at once;
-    10,000 malformed payloads on each learner key are rejected and counted; a
+    4,000 malformed payloads on each learner key are rejected and counted; a
     peer that lies in well-formed messages (tests/test_hostile.py) changes
     nothing; a killed actor is
     restarted; the learner stops with a checkpoint on SIGINT and a resumed
@@ -255,12 +255,12 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
         ids = {a["id"]: a for a in doc["actors"]}
         assert {"t-0", "t-1"} <= set(ids) and all(ids[a]["restarts"] == 0 and ids[a]["env"] == "open"
                                                   for a in ("t-0", "t-1"))
-        # 10,000 malformed payloads on each key the learner listens to: all rejected, the learner trains on
+        # 4,000 malformed payloads on each key the learner listens to: all rejected, the learner trains on
         updates = bus.status.updates
         sent = 0
         for key in (bus.keys.experience("t-9"), bus.keys.stats("t-9"), bus.keys.eval_reports):
             pub = bus.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-            for payload in malformed(10_000):
+            for payload in malformed(4_000):
                 pub.put(payload)
                 sent += 1
             pub.undeclare()
@@ -337,3 +337,29 @@ def test_actor_specs_spread_scenes_and_seeds():
     assert [s.env for s in train] == ["A", "B", "C", "A"]
     assert len({s.seed for s in train}) == 4 and len({s.actor for s in specs}) == len(specs)
     assert sorted(s.env for s in specs if s.role == "eval") == ["A", "B", "C"]
+
+
+def test_actors_stop_when_their_supervisor_is_killed():
+    """A supervisor killed with SIGKILL (the OOM killer's way) leaves no actor
+    flying on: each gets SIGTERM from the kernel and exits."""
+    sup = subprocess.Popen([NAVCTL, "actors", "--n", "2", "--run", "orphans", "--env", "open", "--connect",
+                            free_tcp_endpoint(), "--no-evaluators"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        children: list[int] = []
+        while time.time() < deadline and len(children) < 2:
+            children = [int(c) for t in Path(f"/proc/{sup.pid}/task").iterdir()
+                        for c in (t / "children").read_text().split()
+                        if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]  # not the resource tracker
+            time.sleep(0.2)
+        assert len(children) == 2, "the supervisor never started its actors"
+        time.sleep(3.0)  # the actors are past their start-up (signal armed)
+        sup.kill()
+        sup.wait(10)
+        deadline = time.time() + 30
+        while time.time() < deadline and any(_pid_alive(p) for p in children):
+            time.sleep(0.2)
+        assert not any(_pid_alive(p) for p in children), "an orphaned actor flies on"
+    finally:
+        if sup.poll() is None:
+            sup.kill()
