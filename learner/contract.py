@@ -13,9 +13,9 @@ inserted:
   two observations per transition (each episode start adds one);
 - frames of the run's size;
 - states inside the env's observation space;
-- rewards within what one env step can give (`EnvConfig.max_step_reward`: actors
-  fly the env's own vehicle), master
-  rewards within N of them (Eq. 8 sums at most N steps), N = `sub_steps`;
+- rewards within what one env step can give (`EnvConfig.max_step_reward`:
+  actors fly the env's own vehicle), master rewards within N of them (Eq. 8
+  sums at most N steps), N = `sub_steps`;
 - sub-policy and master choices below M, master segments of 1..N steps;
 - a policy version this learner has reached (a version from the future was
   not acted with any weights it published).

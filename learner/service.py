@@ -1,16 +1,17 @@
 """The distributed learner: `navctl learner up`.
 
 Threads, and why each exists:
-- Zenoh callbacks (Zenoh's own threads) only decode and enqueue: a slow
-  callback would stall the session's receive path. Rejected messages are
+- Zenoh callbacks (Zenoh's own threads) only decode, hold experience to the
+  run's contract (`Ingest.admit`, a few vectorised checks) and enqueue: a
+  slow callback would stall the session's receive path. Rejected messages are
   counted by reason and logged now and then; nothing malformed reaches the
   replay. The inbox is bounded in bytes and per actor (`inbox_bytes`,
   `per_actor_batches`): a peer that floods it is refused ("quota"), not
   queued. Evaluation reports count only from actors that said they evaluate
   (their stats) and only for steps the learner has reached.
 - The inserter moves batches from the queue into the master/sub replay
-  (navctl.learner.ingest: the run's contract, sequence gaps, duplicates,
-  stale policy versions), waiting while inserts are ahead of the
+  (navctl.learner.ingest: sequence gaps and leaps, duplicates, stale policy
+  versions, the table of actors), waiting while inserts are ahead of the
   samples-per-insert limiter. Whatever one batch holds, the inserter counts
   its refusal and goes on.
 - The trainer runs the HTARADrQ updates of navctl.learner.core: one update of
