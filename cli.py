@@ -943,16 +943,15 @@ def zenoh_config_cmd(role: str = typer.Option("", help="router, learner, actor, 
 
 ExpRootOpt = typer.Option(Path("runs/paper"), "--root", help="one folder per run under here")
 BudgetOpt = typer.Option(100_000, "--budget", min=1, help="env steps every run gets (the paper: 100,000)")
-RecordOpt = typer.Option(Path("docs/results/paper/results.json"), "--record",
-                         help="the report's record (in git) of runs whose folders another machine held")
-
-CarryOpt = typer.Option(Path("docs/results/paper/carried"), "--carry",
-                        help="packs (in git) of unfinished runs, to resume on another machine")
+RecordOpt = typer.Option(None, "--record", help="a report's results.json (the repository's: "
+                         "docs/results/paper/results.json): runs finished there count as finished here")
 
 
-def _record(path: Path):
+def _record(path: Optional[Path]):
     from navctl.experiment import recorded
 
+    if path is None:
+        return {}
     try:
         return recorded(path)
     except ValueError as e:
@@ -978,33 +977,28 @@ def _selected(only: Optional[str], group: Optional[str]):
 
 
 @experiment_app.command("plan")
-def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt, record: Path = RecordOpt,
-                    carry: Path = CarryOpt, as_json: bool = typer.Option(False, "--json")) -> None:
+def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt, record: Optional[Path] = RecordOpt,
+                    as_json: bool = typer.Option(False, "--json")) -> None:
     """Every run of the protocol, with how far it has got (here, or on the
-    record where this machine holds less of it) and what its pack carries."""
-    from navctl.carry import CarryError, manifest
+    record where this machine holds less of it)."""
     from navctl.experiment import finished, standing
 
     recorded = _record(record)
     rows = []
     for spec in _selected(None, None):
         row, rec = standing(root, spec, recorded)
-        try:
-            doc = manifest(carry, spec.name)
-        except CarryError as e:
-            _fail(str(e))
-        rows.append({**row, "source": str(root if rec is None else record), "carried": doc and doc["steps"]})
+        rows.append({**row, "source": str(root if rec is None else record)})
     if as_json:
         typer.echo(json.dumps({"root": str(root), "budget": budget, "runs": rows}, indent=2))
         return
     typer.echo(f"{'run':<40}{'group':<10}{'trains on':<10}{'steps':>9}  tests")
     for r in rows:
         tests = ", ".join(r["tests_done"]) or "-"
-        where = ("" if r["source"] == str(root) else "  (on record)") + \
-            (f"  (packed: {r['carried']} steps)" if r["carried"] else "")
+        where = "" if r["source"] == str(root) else "  (on record)"
         typer.echo(f"{r['name']:<40}{r['group']:<10}{r['env']:<10}{r['steps']:>9}  {tests}{where}")
     done = sum(finished(r, budget) for r in rows)
-    typer.echo(f"{done}/{len(rows)} runs complete at a budget of {budget:,} env steps ({root}, {record})")
+    typer.echo(f"{done}/{len(rows)} runs complete at a budget of {budget:,} env steps ({root}"
+               + (f", {record})" if record else ")"))
 
 
 @experiment_app.command("run")
@@ -1018,16 +1012,13 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
                    episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene"),
                    hours: Optional[float] = bounded(None, (0.0, 10_000.0, True), help="wall-clock limit: then every run "
                                                          "checkpoints and stops, as on Ctrl-C"),
-                   record: Path = RecordOpt, carry: Path = CarryOpt,
-                   pack: bool = typer.Option(False, "--pack", help="when the runs stop or finish, pack the "
-                                             "unfinished ones into --carry (as `experiment pack`)")) -> None:
+                   record: Optional[Path] = RecordOpt) -> None:
     """Train (or resume) each selected run to the budget and write its final
     tests; Ctrl-C (or --hours running out) stops every run with a checkpoint,
-    run again to continue. A run finished on the record is not trained
-    again unless --only names it; a run this machine has no checkpoint of
-    resumes from its pack in --carry, if there is one."""
-    from navctl.carry import CarryError
-    from navctl.experiment import Launcher, finished, pack_unfinished, run_all, standing, stop_after
+    run again to continue (on another machine: copy the run folders there
+    first). A run finished on --record is not trained again unless --only
+    names it."""
+    from navctl.experiment import Launcher, finished, run_all, standing, stop_after
 
     recorded = _record(record)
     named = {n.strip() for n in only.split(",")} if only else set()
@@ -1041,31 +1032,9 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
     launch = Launcher(actors=actors, episodes=episodes, stop=_stop_on_signals())
     if hours is not None:
         stop_after(launch.stop, hours, typer.echo)
-    done = run_all(root, specs, budget, launch, jobs, typer.echo, carry)
-    if pack:
-        try:
-            pack_unfinished(root, specs, budget, carry, recorded, typer.echo)
-        except CarryError as e:
-            _fail(str(e))
+    done = run_all(root, specs, budget, launch, jobs, typer.echo)
     if not done:
         raise typer.Exit(1)
-
-
-@experiment_app.command("pack")
-def experiment_pack(root: Path = ExpRootOpt, budget: int = BudgetOpt,
-                    only: Optional[str] = typer.Option(None, help="comma list of run names"),
-                    record: Path = RecordOpt, carry: Path = CarryOpt) -> None:
-    """Pack every unfinished run into --carry, to commit and resume on
-    another machine (`experiment run` unpacks it there); removes the packs
-    of runs that have finished. Run it once the runs have stopped."""
-    from navctl.carry import CarryError
-    from navctl.experiment import pack_unfinished
-
-    try:
-        made = pack_unfinished(root, _selected(only, None), budget, carry, _record(record), typer.echo)
-    except CarryError as e:
-        _fail(str(e))
-    typer.echo(f"{len(made)} run(s) packed into {carry}")
 
 
 @experiment_app.command("ship")
@@ -1087,7 +1056,8 @@ def experiment_ship(name: str = typer.Option(..., "--run", help="a single-scene 
 
 @experiment_app.command("report")
 def experiment_report(root: Path = ExpRootOpt, budget: int = BudgetOpt,
-                      out: Path = typer.Option(Path("docs/results/paper"), "--out", "-o")) -> None:
+                      out: Path = typer.Option(..., "--out", "-o", help="the report's folder (the repository's: "
+                                               "docs/results/paper)")) -> None:
     """Fig. 5 curves, Fig. 6 bars, Tables II and III (beside the paper's),
     unseen layouts and the joint run, from the runs that have finished."""
     from navctl.experiment import report

@@ -7,8 +7,9 @@ Every run is a folder `ROOT/<name>` trained with the distributed trainer
 the final 100-episode test per scene it is judged on (`navctl eval`), written
 as `test-<scene>.json` beside it. A run is done when both exist. Run folders
 stay on the machine that trained them; the report's `results.json`, kept in
-git, is the record of every run that travels (see `recorded`), and an
-unfinished run travels as a pack (navctl.carry) that `run` resumes from.
+git, is the record of every finished run (see `recorded`); an unfinished
+run moves to another machine as its folder, copied, and `run` resumes it
+there.
 
 The protocol:
 - main (Fig. 5, Fig. 6, Table II): sac, drq, adrq, taradrq, htaradrq on each
@@ -36,7 +37,6 @@ from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from navctl.carry import CarryError, archive_of, discard, manifest, pack, unpack
 from navctl.clikit import write_atomic
 
 ALGOS = ("sac", "drq", "adrq", "taradrq", "htaradrq")
@@ -179,54 +179,10 @@ def stop_after(stop: threading.Event, hours: float, log=print) -> threading.Time
     return timer
 
 
-def adopt(root: Path, spec: RunSpec, carry: Path, log=print) -> None:
-    """Unpack the run's pack from `carry` (see navctl.carry) where it holds
-    more steps than this machine's folder, and that folder no checkpoint (a
-    folder with one is trained on: it is never replaced). CarryError for a
-    pack that does not check out."""
-    doc = manifest(carry, spec.name)
-    here = progress(root, spec)["steps"]
-    if doc is None or doc["steps"] <= here:
-        return
-    if here > 0:
-        log(f"{spec.name}: {carry} carries {doc['steps']} steps, {root / spec.name} holds {here}: trained on "
-            "from here (move the folder away to resume from the pack)")
-        return
-    steps = unpack(carry, spec.name, root / spec.name)
-    log(f"{spec.name}: unpacked {archive_of(carry, spec.name)} ({steps} env steps)")
-
-
-def pack_unfinished(root: Path, specs: list[RunSpec], budget: int, carry: Path,
-                    record: dict[str, Recorded], log=print) -> list[dict]:
-    """Pack every selected training run this machine holds further than its
-    pack (and not finished at `budget`) into `carry`, and remove the packs of
-    runs that are finished here or on the record. Returns the new manifests."""
-    made = []
-    for spec in (s for s in specs if s.trains):
-        row, _ = standing(root, spec, record)
-        doc = manifest(carry, spec.name)
-        if finished(row, budget):
-            if discard(carry, spec.name):
-                log(f"{spec.name}: finished, its pack removed from {carry}")
-        elif progress(root, spec)["steps"] > (doc["steps"] if doc else 0):
-            doc = pack(root / spec.name, carry)
-            made.append(doc)
-            log(f"{spec.name}: packed {doc['steps']} env steps into {carry / doc['archive']} "
-                f"({doc['bytes'] / 2 ** 20:.1f} MiB)")
-    return made
-
-
 def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
-            log_file: Path | None = None, carry: Path | None = None) -> bool:
-    """Train (or resume, from a pack in `carry` where this machine lacks the
-    run) to the budget, then the final tests; False if stopped early."""
+            log_file: Path | None = None) -> bool:
+    """Train (or resume) to the budget, then the final tests; False if stopped early."""
     folder = root / spec.name
-    if spec.trains and carry is not None:
-        try:
-            adopt(root, spec, carry, log)
-        except CarryError as e:
-            log(f"{spec.name}: {e}")
-            return False
     state = progress(root, spec)
     if spec.trains and state["steps"] < budget:
         resume = ["--resume"] if state["steps"] > 0 else ["--algo", spec.algo, "--env", spec.env, "--preset", "cpu",
@@ -238,7 +194,7 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
                     "--out", str(folder), log_file=log_file)
         if rc != 0 or progress(root, spec)["steps"] < budget:
             log(f"{spec.name}: stopped at {progress(root, spec)['steps']} steps (exit {rc}); run again to continue "
-                "(here, or on another machine after `navctl experiment pack`)")
+                "(here, or on another machine with the folder copied there)")
             return False
     for scene, layout in spec.tests:
         out = test_file(folder, scene, layout)
@@ -254,8 +210,7 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
     return True
 
 
-def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, jobs: int = 1, log=print,
-            carry: Path | None = None) -> bool:
+def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, jobs: int = 1, log=print) -> bool:
     """The runs in the order given, `jobs` at a time. With one job a run's
     output is this process's; with several, each run (its own learner and
     actors) writes `ROOT/<name>.log` and its learner gets an equal share of the
@@ -284,7 +239,7 @@ def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, job
                 log_file = root / f"{spec.name}.log"
                 log(f"{spec.name}: output in {log_file}")
             try:
-                if not run_one(root, spec, budget, launch, log, log_file, carry):
+                if not run_one(root, spec, budget, launch, log, log_file):
                     failed.set()
             except BaseException:
                 failed.set()

@@ -271,11 +271,10 @@ def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(
 
     from test_cli import NAVCTL
 
-    root, carry = tmp_path / "paper", tmp_path / "carry"
-    apart = ["--record", str(tmp_path / "r.json"), "--carry", str(carry)]   # not the repository's record
-    # 54 s: after the trainer has started (the SIGINT case shows it running within ~15 s on 2 cores);
-    # then the stopped run is packed
-    limit = ["--hours", "0.015", "--pack"] if how == "hours" else []
+    root = tmp_path / "paper"
+    apart = ["--record", str(tmp_path / "r.json")]   # not the repository's record
+    # 54 s: after the trainer has started (the SIGINT case shows it running within ~15 s on 2 cores)
+    limit = ["--hours", "0.015"] if how == "hours" else []
     proc = subprocess.Popen([NAVCTL, "experiment", "run", "--root", str(root), "--only", "sac-A-s0", "--actors", "1",
                              "--budget", "1000000", *apart, *limit], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -296,99 +295,7 @@ def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(
     assert ("time limit of 0.015 h reached" in out) == (how == "hours"), out
     plan = json.loads(navctl("experiment", "plan", "--root", str(root), "--json", *apart).stdout)
     row = next(r for r in plan["runs"] if r["name"] == "sac-A-s0")
-    assert row["steps"] > 0 and row["carried"] == (row["steps"] if how == "hours" else None)
-
-
-def test_an_unfinished_run_travels_as_a_pack_and_resumes_on_a_new_machine(tmp_path):
-    """A run stopped short of the budget, packed, resumed where the machine
-    has no folder of it (a fresh clone): it goes on from the packed step
-    with its replay, and its pack is removed once it has finished."""
-    import tarfile
-
-    carry, record = tmp_path / "carry", tmp_path / "r" / "results.json"
-    common = ["--record", str(record), "--carry", str(carry)]
-    first = tmp_path / "machine1"
-    navctl("experiment", "run", "--root", str(first), "--only", "sac-B-s0", "--actors", "1", "--budget", "200",
-           "--test-episodes", "1", *common)
-    steps = json.loads(navctl("experiment", "plan", "--root", str(first), "--json", *common).stdout)["runs"]
-    steps = next(r["steps"] for r in steps if r["name"] == "sac-B-s0")
-    budget = str(steps + 200)   # unfinished at this budget
-    out = navctl("experiment", "pack", "--root", str(first), "--budget", budget, *common).stdout
-    doc = json.loads((carry / "sac-B-s0.json").read_text())
-    assert doc["steps"] == steps and f"packed {steps} env steps" in out and "1 run(s) packed" in out
-    with tarfile.open(carry / "sac-B-s0.tar.xz") as tar:
-        names = set(tar.getnames())
-    assert {"config.json", "run.json", "checkpoints/latest", f"checkpoints/{doc['checkpoint']}/replay.npz"} <= names
-    assert not any(n.startswith("tb") for n in names), "no event files: the least a resume needs"
-    again = navctl("experiment", "pack", "--root", str(first), "--budget", budget, *common).stdout
-    assert "0 run(s) packed" in again, "a pack as far as the folder is not written again"
-    plan = navctl("experiment", "plan", "--root", str(tmp_path / "empty"), *common).stdout
-    assert f"(packed: {steps} steps)" in plan
-
-    second = tmp_path / "machine2"
-    good = (carry / "sac-B-s0.tar.xz").read_bytes()
-    (carry / "sac-B-s0.tar.xz").write_bytes(good[:-100] + bytes(100))         # damaged in transit
-    bad = navctl("experiment", "run", "--root", str(second), "--only", "sac-B-s0", "--actors", "1", "--budget",
-                 budget, *common, check=False)
-    assert bad.returncode == 1 and "SHA-256 differs" in bad.stdout and not (second / "sac-B-s0").exists()
-    (carry / "sac-B-s0.tar.xz").write_bytes(good)
-    resumed = navctl("experiment", "run", "--root", str(second), "--only", "sac-B-s0", "--actors", "1", "--budget",
-                     budget, "--test-episodes", "1", *common).stdout
-    assert f"unpacked {carry / 'sac-B-s0.tar.xz'} ({steps} env steps)" in resumed
-    assert f"training from {steps} to {budget}" in resumed
-    transitions = int(resumed.split("replay of ")[1].split()[0])
-    assert transitions >= steps - 10, "the replay came along (less what the actors had in flight at the stop)"
-    assert not list(second.glob(".unpack-*"))
-    out = navctl("experiment", "pack", "--root", str(second), "--budget", budget, *common).stdout
-    assert "finished, its pack removed" in out and not list(carry.iterdir())
-
-    # a folder that holds a checkpoint is trained on, never replaced by a pack
-    navctl("experiment", "pack", "--root", str(first), "--budget", str(int(budget) + 1000), *common)
-    held = json.loads(navctl("experiment", "plan", "--root", str(second), "--json", *common).stdout)["runs"]
-    assert next(r["carried"] for r in held if r["name"] == "sac-B-s0") == steps
-    kept = navctl("experiment", "run", "--root", str(second), "--only", "sac-B-s0", "--actors", "1", "--budget",
-                  budget, "--test-episodes", "1", *common).stdout
-    assert "unpacked" not in kept and "sac-B-s0: done" in kept
-
-
-@pytest.mark.parametrize("damage", ["manifest not json", "steps nan", "other run", "member outside",
-                                    "member link"])
-def test_a_bad_pack_is_refused_with_its_reason_and_writes_nothing(tmp_path, damage):
-    import hashlib
-    import io
-    import tarfile
-
-    carry, root = tmp_path / "carry", tmp_path / "paper"
-    carry.mkdir()
-    archive = carry / "sac-C-s0.tar.xz"
-    with tarfile.open(archive, "w:xz") as tar:
-        def add(name: str, data: bytes = b"{}", kind: bytes = tarfile.REGTYPE) -> None:
-            info = tarfile.TarInfo(name)
-            info.type, info.size = kind, 0 if kind == tarfile.SYMTYPE else len(data)
-            if kind == tarfile.SYMTYPE:
-                info.linkname = "/etc/passwd"
-            tar.addfile(info, None if kind == tarfile.SYMTYPE else io.BytesIO(data))
-        add("checkpoints/latest", b"step_000000100")
-        add("checkpoints/step_000000100/state.json", b'{"step": 100}')
-        if damage == "member outside":
-            add("../../escaped.txt")
-        if damage == "member link":
-            add("config.json", kind=tarfile.SYMTYPE)
-    doc = {"format": 1, "name": "sac-C-s0", "steps": 100, "checkpoint": "step_000000100",
-           "archive": archive.name, "bytes": archive.stat().st_size,
-           "sha256": hashlib.sha256(archive.read_bytes()).hexdigest()}
-    text = {"manifest not json": json.dumps(doc)[:-5],
-            "steps nan": json.dumps(doc).replace('"steps": 100', '"steps": NaN'),
-            "other run": json.dumps({**doc, "name": "sac-A-s0"})}.get(damage, json.dumps(doc))
-    (carry / "sac-C-s0.json").write_text(text)
-    bad = navctl("experiment", "run", "--root", str(root), "--only", "sac-C-s0", "--carry", str(carry),
-                 "--record", str(tmp_path / "r.json"), check=False)
-    reason = {"manifest not json": "is unreadable", "steps nan": "is not what a pack of sac-C-s0 has",
-              "other run": "is not what a pack of sac-C-s0 has", "member outside": "'../../escaped.txt', which is "
-              "no file of a pack", "member link": "'config.json', which is no file of a pack"}[damage]
-    assert bad.returncode == 1 and reason in bad.stdout, bad.stdout
-    assert not root.exists() or not list(root.rglob("*")), "nothing unpacked, no temporary folder left"
-    assert not (tmp_path / "escaped.txt").exists() and archive.is_file() and (carry / "sac-C-s0.json").is_file()
+    assert row["steps"] > 0 and row["source"] == str(root)
 
 
 def test_the_joint_run_trains_with_an_actor_per_scene(tmp_path):
