@@ -17,7 +17,7 @@ from navctl.clikit import default_connect as _default_connect
 from navctl.clikit import fail as _fail
 from navctl.clikit import say_error
 from navctl.clikit import stop_on_signals as _stop_on_signals
-from navctl.clikit import write_atomic, write_json as _write_json
+from navctl.clikit import JsonOpt, OutOpt, give_result, progress
 from navctl.deploy.commands import deploy_app
 
 app = command_group("navctl: train HTARADrQ UAV navigation policies and fly them.", add_completion=False,
@@ -116,8 +116,7 @@ def env_rollout(env: str = EnvOpt,
                 policy: str = typer.Option("greedy", help="random or greedy"),
                 episodes: int = typer.Option(20, min=1), seed: int = SeedOpt,
                 layout_seed: int = LayoutOpt, height: int = 144, width: int = 256,
-                as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
-                out: Optional[Path] = typer.Option(None, "--out", help="also write the JSON here")) -> None:
+                as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Fly a baseline policy and print its success / collision / timeout rates."""
     from navctl.common.baselines import make_baseline, run_episodes
 
@@ -133,15 +132,14 @@ def env_rollout(env: str = EnvOpt,
 
 
 @bench_app.command("env")
-def bench_env(json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here"),
+def bench_env(as_json: bool = JsonOpt, out: Optional[Path] = OutOpt,
               scenes: str = typer.Option("A,B,C", help="comma-separated scenes"),
               steps: int = typer.Option(600, help="steps per scene at 144x256 (5x that at 36x64)")) -> None:
     """Env steps/s per scene at 144x256 and 36x64, against the bare pybullet render."""
     from navctl.common.env_bench import bench_env as run, format_table
 
     report = run(tuple(s.strip() for s in scenes.split(",") if s.strip()), steps, 5 * steps)
-    typer.echo(format_table(report))
-    _write_json(json_out, report)
+    give_result(report, as_json, out, lambda: typer.echo(format_table(report)))
 
 
 def _parse_sets(sets: list[str]) -> dict:
@@ -197,12 +195,13 @@ def _scenes_and_seed(out: Path, resume: bool, env: Optional[str], seed: Optional
     learning A under B's name)."""
     if not resume:
         return env or "A", 0 if seed is None else seed
-    meta_file = out / "run.json"
+    from navctl.common import runfolder
+
     try:
-        meta = json.loads(meta_file.read_text())
-        saved_env, saved_seed = str(meta["env"]), int(meta["seed"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        _fail(f"--resume needs the run's scenes and seed from {meta_file}: {e}")
+        meta = runfolder.read(out)
+    except runfolder.RunError as e:
+        _fail(f"--resume needs the run's scenes and seed: {e}")
+    saved_env, saved_seed = meta.env, meta.seed
     if env is not None and _envs(env) != _envs(saved_env):
         _fail(f"{out} trains on {saved_env}: --resume keeps its scenes (--env {env} refused)")
     if seed is not None and seed != saved_seed:
@@ -293,7 +292,7 @@ def train(algo: str = AlgoOpt,
           sets: list[str] = SetOpt) -> None:
     """Train one algorithm: a learner and N local actor processes over a
     loopback Zenoh bus (no router), or with --serial the one-process loop."""
-    from navctl.common import checkpoint
+    from navctl.common import checkpoint, runfolder
     from navctl.learner.core import TrainingDiverged
 
     env, seed = _scenes_and_seed(out, resume, env, seed)
@@ -317,7 +316,7 @@ def train(algo: str = AlgoOpt,
             train_serial(cfg, envs[0], out, seed=seed, resume=resume, log=typer.echo, stop=stop.is_set)
         else:
             _train_distributed(cfg, envs, out, seed, resume, actors, free_running, device, stop)
-    except checkpoint.CheckpointError as e:
+    except (checkpoint.CheckpointError, runfolder.RunError) as e:
         _fail(str(e))
     except TrainingDiverged as e:
         _diverged(e)
@@ -384,7 +383,7 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
     weights, checkpoint; until its env-step budget or SIGINT/SIGTERM."""
     import zenoh
 
-    from navctl.common import checkpoint
+    from navctl.common import checkpoint, runfolder
     from navctl.common import protocol as P
     from navctl.common.bus import Exposed, session_config
     from navctl.learner.core import TrainingDiverged
@@ -408,7 +407,7 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
     try:
         session_config("peer", listen, connect, zenoh_config, insecure=insecure, exposes=LEARNER_EXPOSES)
         Learner(cfg, opts, env, seed, typer.echo).run(stop=stop.is_set)
-    except (checkpoint.CheckpointError, Exposed) as e:
+    except (checkpoint.CheckpointError, runfolder.RunError, Exposed) as e:
         _fail(str(e))
     except TrainingDiverged as e:
         _diverged(e)
@@ -541,8 +540,7 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                                                   help="a run folder or one of its checkpoints"),
              env: str = EnvOpt, episodes: int = typer.Option(100, min=1), seed: int = SeedOpt,
              layout_seed: int = LayoutOpt,
-             as_json: bool = typer.Option(False, "--json", help="print the result as JSON"),
-             out: Optional[Path] = typer.Option(None, "--out", help="also write the JSON here")) -> None:
+             as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Evaluate a trained policy: success / collision / timeout rates (Fig. 6),
     flight steps of collision episodes (Table II), mean return."""
     from navctl.common import checkpoint
@@ -564,9 +562,7 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
 
 def _report(doc: dict, as_json: bool, out: Optional[Path]) -> None:
     """One evaluation result: a line for people or JSON for programs."""
-    if as_json:
-        typer.echo(json.dumps(doc, indent=2))
-    else:
+    def summary() -> None:
         crash = doc["mean_collision_steps"]
         name = doc.get("algo") or doc.get("policy")
         typer.echo(f"{doc['env']} {name}: {doc['episodes']} episodes  success {doc['success_rate']:.0%}  "
@@ -575,8 +571,8 @@ def _report(doc: dict, as_json: bool, out: Optional[Path]) -> None:
                    f"steps to crash {'-' if crash is None else f'{crash:.1f}'}"
                    + (f"  crashes out of the camera's view {doc['crashes_out_of_view']}"
                       if doc.get("crash_bearings_deg") else ""))
-    if out is not None:
-        write_atomic(out, json.dumps(doc, indent=2) + "\n")
+
+    give_result(doc, as_json, out, summary)
 
 
 @bench_app.command("learner")
@@ -593,7 +589,7 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
                                                          "(e.g. `git worktree add /tmp/base main`): its paper "
                                                          "update measured in the same run, rounds interleaved"),
                   sets: list[str] = SetOpt,
-                  json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
+                  as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Sub-policy and master updates per second for a preset (with --set
     overrides), GFLOP/s achieved beside the machine's rate on the same op,
     and speed-ups between variants or over another checkout."""
@@ -613,28 +609,31 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
     from navctl.learner.bench import bench_learner as run
 
     report = run(preset, algo, overrides, variants, seconds, rounds, device, plan.torch_threads, against)
-    for r in report["results"]:
-        master = "-" if r["master_updates_per_s"] is None else f"{r['master_updates_per_s']:.1f}"
-        what = f"{algo} {preset}, {r['variant']}" + (f" ({r['tree']})" if r["tree"] != "this" else "")
-        typer.echo(f"{what}: {r['sub_updates_per_s']:.1f} sub-policy updates/s, {master} master updates/s "
-                   f"(median of {rounds} rounds, {r['device_name']}, {r['torch_threads']} thread(s)), "
-                   f"{r['sub_page_faults_per_update']:.0f} page faults per update")
-        if "sub_gflop_per_update" in r:
-            typer.echo(f"  batch {r['batch_size']}, {r['height']}x{r['width']}, K={r['averaged_k']}, views "
-                       f"{r['aug_views'][0]}+{r['aug_views'][1]}, {'one' if r['shared_target_trunk'] else 'K'} "
-                       f"target trunk(s), encoder {r['encoder_dtype']}: {r['sub_gflop_per_update']:.2f} GFLOP per "
-                       f"update ({r['sub_conv_share']:.0%} convolutions), {r['sub_gflops']:.1f} GFLOP/s achieved = "
-                       f"{r['sub_share_of_conv_peak']:.0%} of the same conv alone ({r['conv_gflops']:.1f}; a "
-                       f"float32 matmul {r['matmul_gflops']:.1f})")
-        if "sub_speedup" in r:
-            typer.echo(f"  speed-up over {r['speedup_against']}: {r['sub_speedup']:.2f}x sub-policy"
-                       + (f", {r['master_speedup']:.2f}x master" if "master_speedup" in r else "")
-                       + " (median of per-round ratios)")
-    _write_json(json_out, report)
+
+    def summary() -> None:
+        for r in report["results"]:
+            master = "-" if r["master_updates_per_s"] is None else f"{r['master_updates_per_s']:.1f}"
+            what = f"{algo} {preset}, {r['variant']}" + (f" ({r['tree']})" if r["tree"] != "this" else "")
+            typer.echo(f"{what}: {r['sub_updates_per_s']:.1f} sub-policy updates/s, {master} master updates/s "
+                       f"(median of {rounds} rounds, {r['device_name']}, {r['torch_threads']} thread(s)), "
+                       f"{r['sub_page_faults_per_update']:.0f} page faults per update")
+            if "sub_gflop_per_update" in r:
+                typer.echo(f"  batch {r['batch_size']}, {r['height']}x{r['width']}, K={r['averaged_k']}, views "
+                           f"{r['aug_views'][0]}+{r['aug_views'][1]}, {'one' if r['shared_target_trunk'] else 'K'} "
+                           f"target trunk(s), encoder {r['encoder_dtype']}: {r['sub_gflop_per_update']:.2f} GFLOP per "
+                           f"update ({r['sub_conv_share']:.0%} convolutions), {r['sub_gflops']:.1f} GFLOP/s achieved = "
+                           f"{r['sub_share_of_conv_peak']:.0%} of the same conv alone ({r['conv_gflops']:.1f}; a "
+                           f"float32 matmul {r['matmul_gflops']:.1f})")
+            if "sub_speedup" in r:
+                typer.echo(f"  speed-up over {r['speedup_against']}: {r['sub_speedup']:.2f}x sub-policy"
+                           + (f", {r['master_speedup']:.2f}x master" if "master_speedup" in r else "")
+                           + " (median of per-round ratios)")
+
+    give_result(report, as_json, out, summary)
 
 
 @bench_app.command("time-to-success")
-def bench_time_to_success(out: Path = typer.Option(..., "--out", "-o", help="a new folder for the run and its log"),
+def bench_time_to_success(workdir: Path = typer.Option(..., "--workdir", help="a new folder for the run and its log"),
                           env: str = typer.Option("A", "--env"),
                           target: float = bounded(0.9, (0.0, 1.0), help="success rate to reach"),
                           minutes: float = bounded(15.0, (0.5, 24 * 60.0), help="wall-clock limit"),
@@ -647,7 +646,7 @@ def bench_time_to_success(out: Path = typer.Option(..., "--out", "-o", help="a n
                           label: Optional[str] = typer.Option(None, help="this run's name in the figure"),
                           compare: list[Path] = typer.Option([], "--compare", help="earlier results (JSON) drawn "
                                                              "beside this one"),
-                          json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here"),
+                          as_json: bool = JsonOpt, out: Optional[Path] = OutOpt,
                           png: Optional[Path] = typer.Option(None, "--png", help="the curve against wall-clock "
                                                              "minutes")) -> None:
     """Wall-clock time until the main job (`make run`: HTARADrQ, cpu preset,
@@ -667,33 +666,36 @@ def bench_time_to_success(out: Path = typer.Option(..., "--out", "-o", help="a n
                   "--set", f"eval_every={eval_every}", "--set", f"eval_episodes={eval_episodes}",
                   *[a for item in sets for a in ("--set", item)])
     try:
-        report = time_to_success(out, env, target, minutes, train_args, typer.echo)
+        report = time_to_success(workdir, env, target, minutes, train_args, progress(as_json))
     except FileExistsError as e:
         _fail(str(e))
     report["label"] = label or " ".join([variant, *sets])
     got = report["time_to_target_s"]
-    typer.echo(f"{report['label']}: " + (f"{target:.0%} on {env} after {got / 60:.1f} min ({report['steps_at_target']} "
-                                          f"env steps)" if got is not None else
-                                          f"{target:.0%} on {env} not reached in {minutes:g} min")
-               + (f"; {report['env_steps_per_s']} env steps/s" if report["env_steps_per_s"] else ""))
     if png is not None:
         from navctl.common.figures import time_curves_figure
 
         runs = {**earlier, report["label"]: [(p["seconds"], p["success_rate"]) for p in report["curve"]]}
         time_curves_figure(runs, target, png, f"time to {target:.0%} success on {env}")
-        typer.echo(f"wrote {png}")
-    _write_json(json_out, report)
+        progress(as_json)(f"wrote {png}")
+
+    def summary() -> None:
+        typer.echo(f"{report['label']}: " + (f"{target:.0%} on {env} after {got / 60:.1f} min "
+                                              f"({report['steps_at_target']} env steps)" if got is not None else
+                                              f"{target:.0%} on {env} not reached in {minutes:g} min")
+                   + (f"; {report['env_steps_per_s']} env steps/s" if report["env_steps_per_s"] else ""))
+
+    give_result(report, as_json, out, summary)
 
 
 @bench_app.command("gpu")
-def bench_gpu(out: Path = typer.Option(..., "--out", "-o", help="a new folder for the training run"),
+def bench_gpu(workdir: Path = typer.Option(..., "--workdir", help="a new folder for the training run"),
               device: Optional[str] = typer.Option(None, help="default cuda where there is one, else cpu"),
               tiny: bool = typer.Option(False, "--tiny", help="tiny networks and frames: the path, not the figures "
                                         "(what the test suite runs on a CPU)"),
               actors: Optional[int] = typer.Option(None, "--actors", min=1, max=256,
                                                    help="default: the cores less 4, at most 12"),
               minutes: float = bounded(3.0, (0.1, 30.0), help="length of the training run"),
-              json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
+              as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """A GPU host's figures in one command (under ten minutes): paper and cpu
     preset updates/s, paper and fast variants, and a short training run's env
     steps/s with as many actors as the cores allow."""
@@ -705,34 +707,40 @@ def bench_gpu(out: Path = typer.Option(..., "--out", "-o", help="a new folder fo
     from navctl.learner.gpu_bench import bench_gpu as run
 
     try:
-        report = run(out, device, tiny, actors, minutes, plan.torch_threads, typer.echo)
+        report = run(workdir, device, tiny, actors, minutes, plan.torch_threads, progress(as_json))
     except FileExistsError as e:
         _fail(str(e))
-    for r in report["learner"]:
-        typer.echo(f"{r['preset']} preset, {r['variant']}: {r['sub_updates_per_s']:.1f} sub-policy updates/s, "
-                   f"{r['master_updates_per_s']:.1f} master updates/s on {r['device_name']} "
-                   f"({r['sub_gflops']:.0f} GFLOP/s)")
-    t = report["training"]
-    typer.echo(f"training, cpu preset, {t['actors']} actors: {t.get('env_steps_per_s') or 0:.1f} env steps/s, "
-               f"{t.get('updates_per_s') or 0:.1f} updates/s (learner's last progress record)")
-    _write_json(json_out, report)
+
+    def summary() -> None:
+        for r in report["learner"]:
+            typer.echo(f"{r['preset']} preset, {r['variant']}: {r['sub_updates_per_s']:.1f} sub-policy updates/s, "
+                       f"{r['master_updates_per_s']:.1f} master updates/s on {r['device_name']} "
+                       f"({r['sub_gflops']:.0f} GFLOP/s)")
+        t = report["training"]
+        typer.echo(f"training, cpu preset, {t['actors']} actors: {t.get('env_steps_per_s') or 0:.1f} env steps/s, "
+                   f"{t.get('updates_per_s') or 0:.1f} updates/s (learner's last progress record)")
+
+    give_result(report, as_json, out, summary)
 
 
 @bench_app.command("transport")
 def bench_transport(actors: str = typer.Option("1,2,4", help="receiver counts for the weight broadcast"),
-                    json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
+                    as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Transitions/s one learner ingests (36x64 and 144x256) and weight-broadcast
     latency to 1, 2, 4 actor processes (cpu and paper networks)."""
     from navctl.bus_bench import bench_transport as run
 
     report = run(tuple(int(n) for n in actors.split(",")))
-    for r in report["ingestion"]:
-        typer.echo(f"ingest {r['frames']}: {r['transitions_per_s']:,.0f} transitions/s ({r['mb_per_s']:.0f} MB/s "
-                   f"of frames), {r['inserted']}/{r['transitions']} inserted, {r['lost_batches']} batches lost")
-    for r in report["broadcast"]:
-        typer.echo(f"weights {r['preset']} ({r['weights_mb']:.1f} MB) to {r['actors']} actor(s): "
-                   f"median {r['latency_ms_median']:.1f} ms, max {r['latency_ms_max']:.1f} ms (received and loaded)")
-    _write_json(json_out, report)
+
+    def summary() -> None:
+        for r in report["ingestion"]:
+            typer.echo(f"ingest {r['frames']}: {r['transitions_per_s']:,.0f} transitions/s ({r['mb_per_s']:.0f} MB/s "
+                       f"of frames), {r['inserted']}/{r['transitions']} inserted, {r['lost_batches']} batches lost")
+        for r in report["broadcast"]:
+            typer.echo(f"weights {r['preset']} ({r['weights_mb']:.1f} MB) to {r['actors']} actor(s): "
+                       f"median {r['latency_ms_median']:.1f} ms, max {r['latency_ms_max']:.1f} ms (received and loaded)")
+
+    give_result(report, as_json, out, summary)
 
 
 @bench_app.command("system")
@@ -741,7 +749,7 @@ def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Opti
                  threads: Optional[int] = bounded(None, (1, 1024), "--threads", help="the learner's torch threads "
                                                        "(default: as `navctl train` decides for each count)"),
                  sets: list[str] = SetOpt,
-                 json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
+                 as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Learner + N actors training (cpu preset, with --set overrides such as
     replay_ratio=0.25): aggregate env steps/s, updates/s, policy lag; and an
     actor's speed against the bare env."""
@@ -757,30 +765,36 @@ def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Opti
     from navctl.bus_bench import bench_system as run
 
     report = run(env, counts, seconds, variant, threads, overrides)
-    for r in report["training"]:
-        typer.echo(f"{r['actors']} actor(s), learner on {r['learner_threads']} thread(s), {r['variant']} variant, "
-                   f"replay ratio {r['replay_ratio']:g}: "
-                   f"{r['env_steps_per_s']:.1f} env steps/s, {r['updates_per_s']:.1f} "
-                   f"updates/s, policy lag {r['policy_lag']:.0f} versions")
-    typer.echo(f"one actor, learner idle: {report['idle_learner_actor_steps_per_s']:.0f} steps/s vs bare env "
-               f"{report['bare_env_steps_per_s']:.0f} (ratio {report['actor_bus_ratio']:.2f}, goal >= 0.9)")
-    _write_json(json_out, report)
+
+    def summary() -> None:
+        for r in report["training"]:
+            typer.echo(f"{r['actors']} actor(s), learner on {r['learner_threads']} thread(s), {r['variant']} variant, "
+                       f"replay ratio {r['replay_ratio']:g}: "
+                       f"{r['env_steps_per_s']:.1f} env steps/s, {r['updates_per_s']:.1f} "
+                       f"updates/s, policy lag {r['policy_lag']:.0f} versions")
+        typer.echo(f"one actor, learner idle: {report['idle_learner_actor_steps_per_s']:.0f} steps/s vs bare env "
+                   f"{report['bare_env_steps_per_s']:.0f} (ratio {report['actor_bus_ratio']:.2f}, goal >= 0.9)")
+
+    give_result(report, as_json, out, summary)
 
 
 @bench_app.command("deploy")
 def bench_deploy(samples: int = typer.Option(40, min=5, help="decisions timed per network and runtime"),
-                 json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures here")) -> None:
+                 as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Observation -> command -> MAVLink latency on loopback (p50, p99), cpu
     and paper networks, torch and onnxruntime pilots; and inference per step."""
     from navctl.deploy.bench import bench_deploy as run
-    from navctl.deploy.bench import summary
+    from navctl.deploy.bench import summary as line
 
-    report = run(samples, log=typer.echo)
-    for r in report["results"]:
-        typer.echo(summary(r))
-    typer.echo(f"goal: p99 observation -> MAVLink below one control period ({report['control_period_ms']:.0f} ms): "
-               f"{'met' if report['goal_met'] else 'NOT met'}")
-    _write_json(json_out, report)
+    report = run(samples, log=progress(as_json))
+
+    def summary() -> None:
+        for r in report["results"]:
+            typer.echo(line(r))
+        typer.echo(f"goal: p99 observation -> MAVLink below one control period ({report['control_period_ms']:.0f} ms): "
+                   f"{'met' if report['goal_met'] else 'NOT met'}")
+
+    give_result(report, as_json, out, summary)
 
 
 @plot_app.command("curves")

@@ -4,11 +4,12 @@ reports, stopping on signals, and the bus options."""
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import typer
+
+from navctl.common.files import write_atomic
 
 
 def command_group(help: str, **kwargs) -> typer.Typer:
@@ -56,20 +57,28 @@ def bounded(default, limits: tuple, *decls: str, help: str = ""):
     return typer.Option(default, *decls, callback=check, help=f"{help} {interval}".strip())
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """`path` holds the old text or the new, never part of one: files that a
-    later command reads (a final test, the experiment's record) survive a
-    kill in the middle of the write."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+JsonOpt = typer.Option(False, "--json", help="print the result as one JSON object (instead of the summary)")
+OutOpt = typer.Option(None, "--out", "-o", help="also write the result as JSON to this file")
 
 
-def write_json(path: Optional[Path], obj: dict) -> None:
-    if path is not None:
-        write_atomic(path, json.dumps(obj, indent=2) + "\n")
-        typer.echo(f"wrote {path}")
+def give_result(doc: dict, as_json: bool, out: Optional[Path], summary: Callable[[], None] = lambda: None) -> None:
+    """How every command with a result gives it: a summary for people, or
+    with `--json` the JSON alone on stdout; `--out FILE` writes the JSON as
+    well (whole or not at all)."""
+    if as_json:
+        typer.echo(json.dumps(doc, indent=2))
+    else:
+        summary()
+    if out is not None:
+        write_atomic(out, json.dumps(doc, indent=2) + "\n")
+        if not as_json:
+            typer.echo(f"wrote {out}")
+
+
+def progress(as_json: bool) -> Callable[[str], None]:
+    """Where a command's progress lines go: stdout, or stderr under `--json`
+    (stdout then holds the JSON alone, for a program to read)."""
+    return (lambda line: typer.echo(line, err=True)) if as_json else typer.echo
 
 
 def stop_on_signals():

@@ -37,7 +37,7 @@ from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from navctl.clikit import write_atomic
+from navctl.common.files import write_atomic
 
 ALGOS = ("sac", "drq", "adrq", "taradrq", "htaradrq")
 BASELINES = ("random", "greedy")

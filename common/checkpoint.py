@@ -1,13 +1,15 @@
 """Checkpoints: safetensors for every network and optimiser tensor, JSON for
 the rest (config, counters, epsilon, versions, RNG states). Never pickle: a
 checkpoint may come from another machine, and torch.load on foreign files is
-how code gets executed (REFERENCES).
+how code gets executed (docs/references.md, "Checkpoints").
 
-Layout of a run folder:
-    run/config.json                 the TrainConfig the run was started with
+Inside a run folder (navctl.common.runfolder):
     run/checkpoints/step_000500/    networks.safetensors, optim.safetensors, state.json
                                     (+ replay.npz in the newest checkpoint only)
     run/checkpoints/latest          name of the newest complete checkpoint
+state.json holds the config, the counters and the observation
+normalisation the model was trained with, so a checkpoint copied on its
+own (a shipped policy) still says how to fly it.
 A checkpoint folder is written under a temporary name and renamed when
 complete, so a crash mid-write never leaves a half checkpoint as `latest`.
 """
@@ -24,8 +26,10 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from navctl.common import runfolder
 from navctl.common.agent import Agent
 from navctl.common.config import TrainConfig
+from navctl.common.envconfig import Normalisation
 
 FORMAT = 1
 
@@ -58,12 +62,17 @@ def _unflatten_optim(prefix: str, tensors: dict[str, torch.Tensor], meta: dict[s
 
 def save(run: Path, step: int, modules: dict[str, torch.nn.Module],
          optimizers: dict[str, torch.optim.Optimizer], state: dict[str, Any], cfg: TrainConfig,
-         large: dict[str, Callable[[Path], None]] | None = None) -> Path:
+         large: dict[str, Callable[[Path], None]] | None = None,
+         observation: Normalisation | None = None) -> Path:
     """Write checkpoint `step` of a run; returns its folder. `large` names
     files (the replay) and their writers: they are written into this
     checkpoint before it becomes `latest`, and removed from the older ones
-    after (a run keeps one copy, not one per checkpoint)."""
-    ckdir = run / "checkpoints"
+    after (a run keeps one copy, not one per checkpoint). `observation`
+    defaults to the run's (its run.json), where it has one."""
+    run = Path(run)
+    if observation is None and (run / runfolder.META).is_file():
+        observation = runfolder.read(run, cfg).observation
+    ckdir = run / runfolder.CHECKPOINTS
     ckdir.mkdir(parents=True, exist_ok=True)
     final = ckdir / f"step_{step:09d}"
     tmp = ckdir / f".tmp_{step:09d}"
@@ -81,6 +90,8 @@ def save(run: Path, step: int, modules: dict[str, torch.nn.Module],
         save_file(opt_tensors, str(tmp / "optim.safetensors"))
     doc = {"format": FORMAT, "step": step, "algo": cfg.algo.name, "config": cfg.to_dict(),
            "optim": opt_meta, "state": state}
+    if observation is not None:
+        doc["observation"] = observation.to_dict()
     (tmp / "state.json").write_text(json.dumps(doc, indent=1))
     for name, write in (large or {}).items():
         write(tmp / name)
@@ -98,7 +109,7 @@ def save(run: Path, step: int, modules: dict[str, torch.nn.Module],
 def resolve(path: Path) -> Path:
     """A run folder, its checkpoints folder or one checkpoint -> the checkpoint folder."""
     path = Path(path)
-    for candidate in (path / "checkpoints" / "latest", path / "latest"):
+    for candidate in (path / runfolder.CHECKPOINTS / "latest", path / "latest"):
         if candidate.is_file():
             return candidate.parent / candidate.read_text().strip()
     if (path / "state.json").is_file():
@@ -125,6 +136,25 @@ def config_of(path: Path) -> TrainConfig:
         return TrainConfig.from_dict(doc["config"])
     except (KeyError, ValueError, TypeError) as e:   # TypeError: a value of the wrong type
         raise CheckpointError(f"{doc['path']}/state.json holds no config this navctl reads: {e}") from None
+
+
+def normalisation(path: Path) -> Normalisation:
+    """The observation normalisation a checkpoint's model was trained with:
+    its own record, else (a checkpoint from before it was recorded) its run
+    folder's run.json; CheckpointError where neither says it."""
+    doc = read_state(path)
+    ck = Path(doc["path"])
+    try:
+        if "observation" in doc:
+            return Normalisation.from_dict(doc["observation"])
+        run = ck.parent.parent
+        if (run / runfolder.META).is_file():
+            return runfolder.read(run, config_of(ck)).observation
+    except ValueError as e:
+        raise CheckpointError(f"{ck}: {e}") from None
+    raise CheckpointError(f"{ck} does not record the observation normalisation it was trained with, and "
+                          f"no run.json beside it does: fly it from its run folder, or re-export it with "
+                          f"`navctl export --policy` from there")
 
 
 def load(path: Path, modules: dict[str, torch.nn.Module], optimizers: dict[str, torch.optim.Optimizer],
@@ -178,5 +208,5 @@ def save_policy(path: Path, out: Path) -> Path:
     `load_agent`, `navctl eval` and the pilot read; for shipping a policy."""
     doc = read_state(path)
     agent = load_agent(path)
-    final = save(out, int(doc["step"]), agent.modules(), {}, {"source": doc["path"]}, agent.cfg)
-    return final
+    return save(out, int(doc["step"]), agent.modules(), {}, {"source": doc["path"]}, agent.cfg,
+                observation=normalisation(path))

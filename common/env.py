@@ -35,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from navctl.common.envconfig import STATE_HIGH, STATE_LOW, EnvConfig
+from navctl.common.envconfig import STATE_HIGH, STATE_LOW, EnvConfig, state_vector
 from navctl.common.scenes import Scene, build_scene
 from navctl.common.world import Camera, World
 
@@ -193,8 +193,7 @@ class UAVNavEnv(gym.Env):
         np.clip(depth, 0.0, 1.0, out=depth)
         if cfg.depth_dropout > 0:
             depth[self.np_random.random(depth.shape) < cfg.depth_dropout] = 0.0
-        state = np.array([min(1.0, self._distance() / self.scene.diagonal), self.yaw / math.pi,
-                          self.bearing() / math.pi], dtype=np.float32)
+        state = state_vector(self._distance(), self.yaw, self.bearing(), self.scene.diagonal)
         return {"depth": depth[None], "state": state}
 
     def _info(self, outcome: str) -> dict[str, Any]:

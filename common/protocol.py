@@ -28,7 +28,7 @@ import numpy as np
 
 from navctl.common.config import TrainConfig
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 ROOT = "navctl"
 MAX_MESSAGE_BYTES = 64 * 2 ** 20          # transitions, stats, status
 MAX_WEIGHTS_BYTES = 512 * 2 ** 20         # the paper preset's networks are ~10 MB
@@ -501,7 +501,8 @@ class Command:
     flying command is a yaw rate (deg/s, ENU: + turns left) and a forward
     speed. `decision` counts policy steps; `obs_seq` is the observation the
     decision used (-1 none) and `fresh` says the T-frame window restarted
-    there, so a replay can re-run the exact decisions."""
+    there, and `distance_scale` is the goal distance that read 1.0 in the
+    policy's state, so a replay can re-run the exact decisions."""
 
     vehicle: str
     pilot: str             # the pilot process's incarnation: its seq counts from 0
@@ -518,6 +519,7 @@ class Command:
     decision: int
     fresh: bool
     goal: np.ndarray       # (2,) float64 ENU: the goal the decision steered for
+    distance_scale: float  # m: the model's normalisation of the goal distance
 
     kind = "command"
 
@@ -712,6 +714,8 @@ def _check_observation(m: Observation) -> None:
 def _check_command(m: Command) -> None:
     if m.speed < 0:
         raise ProtocolError("command: negative forward speed")
+    if not 0 < m.distance_scale <= 1e4:
+        raise ProtocolError(f"command: a distance scale of {m.distance_scale:g} m")
 
 
 def _check_control(m: Control) -> None:

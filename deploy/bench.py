@@ -29,6 +29,7 @@ from navctl.common import protocol as P
 from navctl.common.agent import Agent
 from navctl.common.bus import free_tcp_endpoint, open_session
 from navctl.common.config import preset
+from navctl.common.envconfig import Normalisation
 from navctl.common.env_bench import machine_info
 from navctl.deploy import mavlink as M
 from navctl.deploy.fly import free_udp_port
@@ -48,7 +49,8 @@ def _policy(folder: Path, name: str) -> tuple[Path, Path]:
     """A random-weight HTARADrQ checkpoint of a preset and its ONNX export."""
     cfg = preset(name, "htaradrq")
     run = folder / name
-    checkpoint.save(run, 1, Agent.fresh(cfg).modules(), {}, {}, cfg)
+    checkpoint.save(run, 1, Agent.fresh(cfg).modules(), {}, {}, cfg,
+                    observation=Normalisation.of("A", cfg.height, cfg.width, cfg.net.frames))
     export(run, folder / f"{name}.onnx")
     return run, folder / f"{name}.onnx"
 

@@ -9,8 +9,8 @@ from typing import Optional
 
 import typer
 
-from navctl.clikit import (ConnectOpt, InsecureOpt, ZenohConfigOpt, bounded, command_group, default_connect,
-                           fail, stop_on_signals, write_json)
+from navctl.clikit import (ConnectOpt, InsecureOpt, JsonOpt, OutOpt, ZenohConfigOpt, bounded, command_group,
+                           default_connect, fail, give_result, progress, stop_on_signals)
 from navctl.common.limits import within
 from navctl.deploy.safety import BRIDGE_LIMITS as LIMITS
 from navctl.deploy.safety import PILOT_RATE_HZ
@@ -60,27 +60,27 @@ def pilot(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                                                help="a run / checkpoint folder, or an exported .onnx file"),
           vehicle: str = VehicleOpt, goal: Optional[str] = typer.Option(None, help="X,Y (m); else from the bus"),
           runtime: str = typer.Option("torch", help="torch, or onnx (onnxruntime, no torch import)"),
-          env: str = typer.Option("A", "--env", help="the scene whose size normalises the goal distance"),
+          env: Optional[str] = typer.Option(None, "--env", help="a simulated scene to fly in, whose size then "
+                                            "normalises the goal distance (default: as the model was trained)"),
           rate: float = bounded(10.0, PILOT_RATE_HZ, help="commands per second"),
           connect: list[str] = ConnectOpt, listen: list[str] = ListenOpt,
           zenoh_config: Optional[Path] = ZenohConfigOpt, insecure: bool = InsecureOpt) -> None:
     """Fly the policy on the vehicle's observations; publish commands."""
-    from navctl.common.checkpoint import CheckpointError
-    from navctl.common.scenes import build_scene
     from navctl.deploy.pilot import Pilot, PilotConfig, PilotCore, load_policy
 
     _check_vehicle(vehicle)
     try:
-        agent, cfg, version = load_policy(checkpoint_path, runtime)
-        scene = build_scene(env)
-    except (CheckpointError, ValueError) as e:
+        policy = load_policy(checkpoint_path, runtime)
+        core = PilotCore(policy, PilotConfig(rate_hz=rate), env)
+    except ValueError as e:   # CheckpointError included
         fail(str(e))
     stop = stop_on_signals()
     session = _session(connect, listen, zenoh_config, insecure, "feed this pilot observations and goals "
                        "(steering the vehicle) and read its commands")
-    core = PilotCore(agent, cfg, PilotConfig(rate_hz=rate, diagonal=scene.diagonal))
-    p = Pilot(session, vehicle, core, version, _xy(goal, "--goal") if goal else None, log=typer.echo)
-    typer.echo(f"pilot: {cfg.algo.name} v{version} ({runtime}) flying vehicle {vehicle!r}, {rate:g} commands/s")
+    p = Pilot(session, vehicle, core, policy.step, _xy(goal, "--goal") if goal else None, log=typer.echo)
+    typer.echo(f"pilot: {policy.cfg.algo.name} step {policy.step} ({runtime}, trained on "
+               f"{policy.observation.scenes}) flying vehicle {vehicle!r}, {rate:g} commands/s; goal distance "
+               f"normalised by {core.distance_scale:.2f} m ({core.scene})")
     p.run(stop)
     typer.echo(f"pilot: stopped after {core.decisions} decisions, {p.sent} commands, "
                f"{p.rejections.count} observations/goals refused")
@@ -239,7 +239,7 @@ def fly(env: str = typer.Option("B", "--env"), checkpoint_path: Optional[Path] =
         runtime: str = typer.Option("torch", help="torch, or onnx (pass the .onnx file as --checkpoint)"),
         record: Optional[Path] = typer.Option(None, help="also record the flight to this MCAP file"),
         verbose: bool = typer.Option(False, help="show every process's output"),
-        json_out: Optional[Path] = typer.Option(None, "--json", help="write the report here")) -> None:
+        as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """The whole chain on this machine: simulated sensors -> bus -> pilot ->
     bus -> bridge -> MAVLink -> simulated autopilot; prints the outcome."""
     from navctl.common.scenes import scene_spec
@@ -257,14 +257,15 @@ def fly(env: str = typer.Option("B", "--env"), checkpoint_path: Optional[Path] =
         if checkpoint_path is None:
             fail("no shipped model found: pass --checkpoint RUN_OR_CHECKPOINT")
     try:
-        _, cfg, _ = load_policy(checkpoint_path, runtime)
+        cfg = load_policy(checkpoint_path, runtime).cfg
     except ValueError as e:
         fail(str(e))
-    report = run(checkpoint_path, key, seed, autopilot, runtime, record, cfg.height, cfg.width, verbose, typer.echo)
-    typer.echo(f"outcome: {report.get('outcome')} after {report.get('time_s', '?')} s, {report.get('path_m', '?')} m "
-               f"flown; landed: {report.get('landed')}; {report.get('setpoints', 0)} setpoints, "
-               f"{report.get('rejected', 0)} commands refused; modes {' -> '.join(report.get('modes', []))}")
-    write_json(json_out, report)
+    report = run(checkpoint_path, key, seed, autopilot, runtime, record, cfg.height, cfg.width, verbose,
+                 progress(as_json))
+    give_result(report, as_json, out, lambda: typer.echo(
+        f"outcome: {report.get('outcome')} after {report.get('time_s', '?')} s, {report.get('path_m', '?')} m "
+        f"flown; landed: {report.get('landed')}; {report.get('setpoints', 0)} setpoints, "
+        f"{report.get('rejected', 0)} commands refused; modes {' -> '.join(report.get('modes', []))}"))
     if report.get("outcome") != "arrival":
         raise typer.Exit(1)
 
@@ -294,33 +295,33 @@ def record_cmd(vehicle: str = VehicleOpt, out: Path = typer.Option(..., "--out",
 def replay(flight: Path = typer.Argument(..., help="an MCAP file from `navctl deploy record`"),
            checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c"),
            runtime: str = typer.Option("torch"),
-           env: str = typer.Option("A", "--env", help="as the pilot's --env"),
-           json_out: Optional[Path] = typer.Option(None, "--json")) -> None:
+           env: Optional[str] = typer.Option(None, "--env", help="normalise the goal distance by this scene's "
+                                             "size instead of what the recorded pilot used"),
+           as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Re-run a pilot on the recorded observations and report where its
     decisions differ from the recorded commands."""
     from dataclasses import asdict
 
-    from navctl.common.checkpoint import CheckpointError
-    from navctl.common.scenes import build_scene
-    from navctl.deploy.pilot import PilotConfig, PilotCore, load_policy
+    from navctl.deploy.pilot import load_policy
     from navctl.deploy.recorder import replay as run
 
     try:
-        agent, cfg, _ = load_policy(checkpoint_path, runtime)
-        core = PilotCore(agent, cfg, PilotConfig(diagonal=build_scene(env).diagonal))
-        report = run(flight, core)
-    except (CheckpointError, ValueError, OSError) as e:
+        report = run(flight, load_policy(checkpoint_path, runtime), env)
+    except (ValueError, OSError) as e:   # CheckpointError included
         fail(str(e))
     if report.decisions == 0:   # "all of none replay" would pass for any file
         fail(f"{flight} holds no pilot commands to replay")
     if report.cut:
-        typer.echo(f"warning: {flight} was not closed by its recorder: {report.cut}")
-    typer.echo(f"{report.decisions} recorded decisions, {report.compared} replayed "
-               f"({report.missing_observations} without their observation): {report.differing} differ, "
-               f"max yaw-rate difference {report.max_yaw_rate_diff_deg:.2e} deg/s")
-    for ex in report.examples[:5]:
-        typer.echo(f"  decision {ex['decision']} (obs {ex['obs_seq']}): recorded {ex['recorded']}, "
-                   f"replayed {ex['replayed']}")
-    write_json(json_out, {**asdict(report), "identical": report.identical})
+        typer.echo(f"warning: {flight} was not closed by its recorder: {report.cut}", err=True)
+
+    def summary() -> None:
+        typer.echo(f"{report.decisions} recorded decisions, {report.compared} replayed "
+                   f"({report.missing_observations} without their observation): {report.differing} differ, "
+                   f"max yaw-rate difference {report.max_yaw_rate_diff_deg:.2e} deg/s")
+        for ex in report.examples[:5]:
+            typer.echo(f"  decision {ex['decision']} (obs {ex['obs_seq']}): recorded {ex['recorded']}, "
+                       f"replayed {ex['replayed']}")
+
+    give_result({**asdict(report), "identical": report.identical}, as_json, out, summary)
     if not report.identical:
         raise typer.Exit(1)

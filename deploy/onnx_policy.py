@@ -6,8 +6,9 @@ The graph takes the uint8 window (1, T, H, W) and the state (1, 3) and
 returns every network's answer at once: the master's Q-values (1, M), each
 sub-policy's mean action (1, M) and attention weights (1, M, T). Running all
 M sub-policies costs a little more than running the active one, and keeps
-the graph free of control flow. The TrainConfig and the checkpoint's step
-travel in the model's metadata, so the file is all a companion computer needs.
+the graph free of control flow. The TrainConfig, the checkpoint's step and
+the observation normalisation travel in the model's metadata, so the file is
+all a companion computer needs.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 
 from navctl.common.acting import Acting
 from navctl.common.config import TrainConfig
+from navctl.common.envconfig import Normalisation
 
 OPSET = 17
 META_KEY = "navctl"
@@ -61,7 +63,8 @@ def export(checkpoint_path: Path, out: Path) -> dict:
         torch.onnx.export(Graph().eval(), (frames, state), str(out), input_names=["frames", "state"],
                           output_names=["master_q", "actions", "attention"], opset_version=OPSET, dynamo=False)
     meta = {"config": cfg.to_dict(), "step": int(checkpoint.read_state(checkpoint_path)["step"]),
-            "checkpoint": str(checkpoint.resolve(checkpoint_path))}
+            "checkpoint": str(checkpoint.resolve(checkpoint_path)),
+            "observation": checkpoint.normalisation(checkpoint_path).to_dict()}
     model = onnx.load(str(out))
     entry = model.metadata_props.add()
     entry.key, entry.value = META_KEY, json.dumps(meta)
@@ -84,6 +87,10 @@ class OnnxAgent(Acting):
             self.cfg = TrainConfig.from_dict(meta["config"])
         except Exception as e:  # onnxruntime raises its own exception types for bad files
             raise ValueError(f"{path} is not a navctl ONNX policy: {e}") from None
+        if "observation" not in meta:
+            raise ValueError(f"{path} does not record the observation normalisation it was trained with "
+                             "(exported by an older navctl): export it again with `navctl export --onnx`")
+        self.observation = Normalisation.from_dict(meta["observation"])
         self.step = int(meta["step"])
         cfg = self.cfg
         super().__init__(cfg.net.frames, cfg.height, cfg.width, cfg.algo.hierarchical, cfg.n_sub_policies,

@@ -31,9 +31,8 @@ import numpy as np
 from navctl.common import protocol as P
 from navctl.common.acting import Acting
 from navctl.common.config import TrainConfig
-from navctl.common.envconfig import EnvConfig
+from navctl.common.envconfig import EnvConfig, Normalisation, state_vector
 from navctl.common.limits import within
-from navctl.common.scenes import build_scene
 from navctl.deploy.mavlink import wrap
 from navctl.deploy.safety import PILOT_RATE_HZ
 
@@ -43,14 +42,13 @@ GOAL_CLOCK_S = 60.0  # a goal's sequence (its sender's clock) may differ from ou
 
 @dataclass(frozen=True)
 class PilotConfig:
-    """The flight the policy was trained for (EnvConfig) and the stream."""
+    """The flight the policy was trained for (EnvConfig) and the stream; what
+    its observations are normalised by comes with the model (Normalisation)."""
 
     rate_hz: float = 10.0                   # commands per second (the bridge's deadman needs > 2)
     dt: float = _ENV.dt                     # s of observation time between decisions
     speed: float = _ENV.speed               # m/s forward while flying
     yaw_rate_max_deg: float = _ENV.yaw_rate_max_deg
-    max_range: float = _ENV.far             # m: the depth that reads 1.0 in training
-    diagonal: float = build_scene("A").diagonal  # m: distance normalisation of the state
     arrival_radius: float = _ENV.arrival_radius
     max_obs_age: float = 0.3                # s: an older observation is stale
     window_gap: float = 1.5                 # s: a longer gap between decisions restarts the window
@@ -61,20 +59,33 @@ class PilotConfig:
         within("the pilot's rate (Hz)", self.rate_hz, *PILOT_RATE_HZ)
 
 
-def load_policy(path: Path, runtime: str = "torch") -> tuple[Acting, TrainConfig, int]:
+@dataclass(frozen=True)
+class Policy:
+    """A model ready to fly: the acting agent, its config, the training step
+    it was saved at, and the observation normalisation it was trained with."""
+
+    agent: Acting
+    cfg: TrainConfig
+    step: int
+    observation: Normalisation
+
+
+def load_policy(path: Path, runtime: str = "torch") -> Policy:
     """A checkpoint (torch) or an exported .onnx file (onnxruntime, no torch
-    import) -> (acting agent, its config, policy version = training step)."""
+    import); ValueError (CheckpointError) for one that does not say how its
+    observations were normalised."""
     if runtime == "onnx":
         from navctl.deploy.onnx_policy import OnnxAgent
 
         agent = OnnxAgent(path)
-        return agent, agent.cfg, agent.step
+        return Policy(agent, agent.cfg, agent.step, agent.observation)
     if runtime != "torch":
         raise ValueError(f"runtime must be torch or onnx, got {runtime!r}")
     from navctl.common import checkpoint
 
+    observation = checkpoint.normalisation(path)
     agent = checkpoint.load_agent(path)
-    return agent, agent.cfg, int(checkpoint.read_state(path)["step"])
+    return Policy(agent, agent.cfg, int(checkpoint.read_state(path)["step"]), observation)
 
 
 def resize_nearest(depth: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -103,23 +114,37 @@ class Verdict:
 
 
 class PilotCore:
-    """Observation + goal -> decision, the same online and in replay."""
+    """Observation + goal -> decision, the same online and in replay.
 
-    def __init__(self, agent: Acting, cfg: TrainConfig, pilot: PilotConfig):
+    The goal distance is normalised as the model was trained: by its own
+    scene's size (`scene` None), by `scene`'s (the model flown in another
+    simulated scene, as `navctl eval --env` flies it), or by an explicit
+    `distance_scale` (a replay, with what the recorded pilot used)."""
+
+    def __init__(self, policy: Policy, pilot: PilotConfig, scene: str | None = None,
+                 distance_scale: float | None = None):
         pilot.validate()
-        self.agent, self.cfg, self.p = agent, cfg, pilot
+        norm, cfg = policy.observation, policy.cfg
+        if (norm.height, norm.width, norm.frames) != (cfg.height, cfg.width, cfg.net.frames):
+            raise ValueError(f"the model's normalisation ({norm.height}x{norm.width}, {norm.frames} frames) "
+                             f"does not match its networks ({cfg.height}x{cfg.width}, {cfg.net.frames} frames)")
+        self.agent, self.cfg, self.p = policy.agent, cfg, pilot
+        if distance_scale is None:
+            self.scene, self.distance_scale = norm.scale_for(scene)
+        else:
+            self.scene, self.distance_scale = "given", within("distance scale (m)", distance_scale, 1e-3, 1e4)
+        self.max_range = norm.max_range
         self.decisions = 0
         self.window_open = False
 
     def observation(self, obs: P.Observation, goal: tuple[float, float]) -> dict[str, np.ndarray]:
         """A bus observation as the env's observation dict (depth in [0, 1],
-        state [d / diagonal, yaw / pi, beta / pi])."""
-        depth = np.where(obs.depth >= obs.max_range, self.p.max_range, obs.depth)
-        depth = resize_nearest(np.clip(depth / self.p.max_range, 0.0, 1.0), self.cfg.height, self.cfg.width)
+        the state of navctl.common.envconfig.state_vector)."""
+        depth = np.where(obs.depth >= obs.max_range, self.max_range, obs.depth)
+        depth = resize_nearest(np.clip(depth / self.max_range, 0.0, 1.0), self.cfg.height, self.cfg.width)
         dx, dy = goal[0] - obs.position[0], goal[1] - obs.position[1]
         beta = wrap(math.atan2(dy, dx) - obs.yaw)
-        state = np.array([min(1.0, math.hypot(dx, dy) / self.p.diagonal), wrap(obs.yaw) / math.pi,
-                          beta / math.pi], np.float32)
+        state = state_vector(math.hypot(dx, dy), wrap(obs.yaw), beta, self.distance_scale)
         return {"depth": depth.astype(np.float32)[None], "state": state}
 
     def decide(self, obs: P.Observation, goal: tuple[float, float], fresh: bool) -> Verdict:
@@ -237,7 +262,8 @@ class Pilot:
         v = self.verdict
         msg = P.Command(self.vehicle, self.incarnation, self.seq, time.time(), v.yaw_rate_deg, v.speed, v.hold, v.reason,
                         self.version, v.sub_policy, v.attention, v.obs_seq, v.decision, v.fresh,
-                        np.array(self.goal if self.goal is not None else (0.0, 0.0), np.float64))
+                        np.array(self.goal if self.goal is not None else (0.0, 0.0), np.float64),
+                        self.core.distance_scale)
         self._pub.put(P.encode(msg))
         self.seq += 1
         self.sent += 1

@@ -188,10 +188,14 @@ class ReplayReport:
         return self.compared == self.decisions and self.differing == 0
 
 
-def replay(path: Path, core, tolerance_deg: float = 1e-3) -> ReplayReport:
-    """Re-run `core` (a fresh PilotCore) on the observations each recorded
-    decision used, with the recorded goal and window restarts, and compare."""
+def replay(path: Path, policy, scene: str | None = None, tolerance_deg: float = 1e-3) -> ReplayReport:
+    """Re-run `policy` (navctl.deploy.pilot.Policy) on the observations each
+    recorded decision used, with the recorded goal, window restarts and goal
+    distance normalisation (or `scene`'s, where given), and compare."""
+    from navctl.deploy.pilot import PilotConfig, PilotCore
+
     flight, cut = read_flight(path)
+    core = None
     obs = {o.seq: o for o in flight["observation"]}
     report = ReplayReport(cut=cut)
     last = 0
@@ -204,6 +208,10 @@ def replay(path: Path, core, tolerance_deg: float = 1e-3) -> ReplayReport:
         if o is None:
             report.missing_observations += 1
             continue
+        if core is None:
+            core = PilotCore(policy, PilotConfig(), scene, None if scene else c.distance_scale)
+        elif scene is None:
+            core.distance_scale = c.distance_scale
         v = core.decide(o, (float(c.goal[0]), float(c.goal[1])), fresh=c.fresh)
         report.compared += 1
         diff = abs(v.yaw_rate_deg - c.yaw_rate_deg)

@@ -11,6 +11,7 @@ from collections import deque
 from pathlib import Path
 from typing import IO, Any, Callable
 
+from navctl.common import runfolder
 from navctl.common.baselines import EvalResult
 
 
@@ -53,8 +54,8 @@ class Metrics:
         from torch.utils.tensorboard import SummaryWriter
 
         self.out = Path(out)
-        self.file = _append_lines(self.out / "metrics.jsonl")
-        self.tb = SummaryWriter(str(self.out / "tb"))
+        self.file = _append_lines(self.out / runfolder.METRICS)
+        self.tb = SummaryWriter(str(self.out / runfolder.TENSORBOARD))
         self.total, self.log, self.every_s = total, log, every_s
         self.recent: deque[str] = deque(maxlen=50)
         self.returns: deque[float] = deque(maxlen=50)
@@ -121,7 +122,7 @@ class Metrics:
 def _evals(run: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """A run's `run.json` and its eval records, each with the scene it was
     flown on (records before scenes were written are the run's own env)."""
-    meta_file, metrics_file = Path(run) / "run.json", Path(run) / "metrics.jsonl"
+    meta_file, metrics_file = Path(run) / runfolder.META, Path(run) / runfolder.METRICS
     if not meta_file.is_file() or not metrics_file.is_file():
         raise ValueError(f"{run} is not a training run (no run.json / metrics.jsonl)")
     meta = json.loads(meta_file.read_text())

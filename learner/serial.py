@@ -12,7 +12,6 @@ episode with exactly the saved counters.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Callable
 
@@ -20,7 +19,7 @@ from navctl.common.agent import AgentPolicy
 from navctl.common.baselines import EVAL_SEED, EvalResult, run_episodes
 from navctl.common.config import TrainConfig
 from navctl.common.env import UAVNavEnv
-from navctl.common import checkpoint
+from navctl.common import checkpoint, runfolder
 from navctl.learner.core import HTARADrQ
 from navctl.learner.metrics import Metrics
 from navctl.common.rollout import run_episode
@@ -37,12 +36,8 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
         state = algo.load(out)
         log(f"resumed {checkpoint.resolve(out)} at step {algo.counters.env_steps}, "
             f"replay of {algo.replay.transitions} transitions")
-    elif (out / "checkpoints" / "latest").exists():
-        raise checkpoint.CheckpointError(f"{out} already holds a run: pass --resume or another --out")
     else:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(cfg.to_json())
-        (out / "run.json").write_text(json.dumps({"algo": cfg.algo.name, "env": env_name, "seed": seed}))
+        runfolder.create(out, cfg, env_name, seed, "serial")
         state = {}
     log(algo.replay.describe())
     env = UAVNavEnv(env_name, height=cfg.height, width=cfg.width)

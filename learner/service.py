@@ -32,7 +32,6 @@ current weights at once instead of waiting for the next publication.
 
 from __future__ import annotations
 
-import json
 import queue
 import threading
 import time
@@ -43,7 +42,7 @@ from typing import Callable
 
 import numpy as np
 
-from navctl.common import checkpoint
+from navctl.common import checkpoint, runfolder
 from navctl.common import protocol as P
 from navctl.common.baselines import EvalResult
 from navctl.common.config import TrainConfig
@@ -87,8 +86,8 @@ class Learner:
         self.opts, self.log = opts, log
         self.scenes = [e for e in env.split(",") if e and e != "?"]
         out = Path(opts.out)
-        if not opts.resume and (out / "checkpoints" / "latest").exists():
-            raise checkpoint.CheckpointError(f"{out} already holds a run: pass --resume or another --out")
+        if not opts.resume and runfolder.holds_run(out):
+            raise runfolder.RunError(f"{out} already holds a run: pass --resume or another --out")
         self.cfg = cfg
         self.algo = HTARADrQ(cfg, seed, device=opts.device)
         if opts.resume:
@@ -96,10 +95,7 @@ class Learner:
             log(f"resumed {checkpoint.resolve(out)} at step {self.algo.counters.env_steps}, "
                 f"weights v{self.algo.counters.version}, replay of {self.algo.replay.transitions} transitions")
         else:
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "config.json").write_text(cfg.to_json())
-            (out / "run.json").write_text(json.dumps({"algo": cfg.algo.name, "env": env, "seed": seed,
-                                                      "run": opts.run, "mode": "distributed"}))
+            runfolder.create(out, cfg, env, seed, "distributed", opts.run)
         log(self.algo.replay.describe())
         self.keys = P.Keys(opts.run)
         self.incarnation = uuid.uuid4().hex[:12]  # orders this process's weight versions for the actors

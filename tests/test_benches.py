@@ -17,9 +17,9 @@ def navctl(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
 def test_time_to_success_stops_at_the_target_and_draws_the_curve(tmp_path):
     out, result, png = tmp_path / "run", tmp_path / "t.json", tmp_path / "t.png"
     # a target of 0 is met by the first evaluation: the run must stop there, cleanly
-    proc = navctl("bench", "time-to-success", "--out", str(out), "--env", "open", "--target", "0",
+    proc = navctl("bench", "time-to-success", "--workdir", str(out), "--env", "open", "--target", "0",
                   "--minutes", "4", "--eval-every", "200", "--eval-episodes", "2", "--actors", "1",
-                  "--set", "seed_steps=100", *TINY_SETS, "--label", "tiny", "--json", str(result), "--png", str(png))
+                  "--set", "seed_steps=100", *TINY_SETS, "--label", "tiny", "--out", str(result), "--png", str(png))
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads(result.read_text())
     assert len(doc["curve"]) >= 1 and all(p["seconds"] > 0 for p in doc["curve"])
@@ -27,14 +27,14 @@ def test_time_to_success_stops_at_the_target_and_draws_the_curve(tmp_path):
     assert "0% on open after" in proc.stdout
     assert doc["exit_code"] == 0 and (out / "run" / "checkpoints" / "latest").is_file()   # stopped cleanly
     assert png.read_bytes()[:4] == b"\x89PNG"
-    again = navctl("bench", "time-to-success", "--out", str(out), "--minutes", "1")
+    again = navctl("bench", "time-to-success", "--workdir", str(out), "--minutes", "1")
     assert again.returncode == 2 and "exists" in again.stderr
 
 
 def test_the_gpu_script_runs_on_a_cpu_with_tiny_sizes(tmp_path):
     out = tmp_path / "gpu.json"
     proc = navctl("bench", "gpu", "--device", "cpu", "--tiny", "--actors", "1", "--minutes", "0.35",
-                  "--out", str(tmp_path / "gpu"), "--json", str(out))
+                  "--workdir", str(tmp_path / "gpu"), "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads(out.read_text())
     rows = {(r["preset"], r["variant"]): r for r in doc["learner"]}
@@ -42,5 +42,5 @@ def test_the_gpu_script_runs_on_a_cpu_with_tiny_sizes(tmp_path):
     assert all(r["sub_updates_per_s"] > 0 and r["master_updates_per_s"] > 0 for r in rows.values())
     assert rows[("cpu", "fast")]["sub_gflop_per_update"] < rows[("cpu", "paper")]["sub_gflop_per_update"] / 2
     assert doc["training"]["exit_code"] == 0 and doc["training"]["env_steps_per_s"] > 0
-    proc = navctl("bench", "gpu", "--device", "cuda:99", "--out", str(tmp_path / "x"), "--tiny")
+    proc = navctl("bench", "gpu", "--device", "cuda:99", "--workdir", str(tmp_path / "x"), "--tiny")
     assert proc.returncode == 2 and "--device cuda:99" in proc.stderr and "Traceback" not in proc.stderr

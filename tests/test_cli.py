@@ -49,7 +49,7 @@ def test_env_rollout_prints_rates_and_writes_json(tmp_path):
 
 def test_bench_env_writes_figures(tmp_path):
     out = tmp_path / "bench.json"
-    proc = navctl("bench", "env", "--scenes", "A", "--steps", "30", "--json", str(out))
+    proc = navctl("bench", "env", "--scenes", "A", "--steps", "30", "--out", str(out))
     assert "ratio" in proc.stdout
     report = json.loads(out.read_text())
     sizes = {(r["height"], r["width"]) for r in report["results"]}
@@ -97,7 +97,7 @@ def test_a_path_that_cannot_be_written_exits_2_naming_it(tmp_path, args):
 
 def test_bench_learner_writes_update_rates(tmp_path):
     out = tmp_path / "learner.json"
-    proc = navctl("bench", "learner", "--preset", "cpu", "--algo", "htaradrq", "--seconds", "1", "--json", str(out))
+    proc = navctl("bench", "learner", "--preset", "cpu", "--algo", "htaradrq", "--seconds", "1", "--out", str(out))
     assert "sub-policy updates/s" in proc.stdout and "batch 32, 36x64" in proc.stdout
     row = json.loads(out.read_text())["results"][0]
     assert row["sub_updates_per_s"] > 0 and row["master_updates_per_s"] > 0 and row["averaged_k"] == 5

@@ -26,6 +26,7 @@ from navctl.common import protocol as P
 from navctl.common.agent import Agent
 from navctl.common.bus import free_tcp_endpoint, open_session
 from navctl.common.config import preset
+from navctl.common.envconfig import Normalisation
 from navctl.deploy import mavlink as M
 from navctl.deploy.bridge import Bridge, BridgeConfig
 from navctl.deploy.fly import free_udp_port
@@ -43,8 +44,12 @@ def fresh_checkpoint(tmp_path_factory) -> Path:
     cfg = preset("cpu", "htaradrq")
     agent = Agent.fresh(cfg, seed=3)
     run = tmp_path_factory.mktemp("policy")
-    checkpoint.save(run, 7, agent.modules(), {}, {}, cfg)
+    checkpoint.save(run, 7, agent.modules(), {}, {}, cfg, observation=_norm(cfg))
     return run
+
+
+def _norm(cfg, env: str = "A") -> Normalisation:
+    return Normalisation.of(env, cfg.height, cfg.width, cfg.net.frames)
 
 
 @pytest.fixture()
@@ -104,7 +109,7 @@ def autopilot():
 def cmd(seq: int, stamp: float, yaw_rate: float = 20.0, speed: float = 1.0, pilot: str = "p1", hold: bool = False,
         vehicle: str = VEHICLE) -> bytes:
     return P.encode(P.Command(vehicle, pilot, seq, stamp, yaw_rate, speed, hold, "", 1, 0, np.zeros(4, np.float32),
-                              seq, seq, False, np.zeros(2)))
+                              seq, seq, False, np.zeros(2), 33.9))
 
 
 def ctl(action: str, stamp: float, seq: int | None = None) -> bytes:
@@ -334,9 +339,9 @@ def obs_msg(seq: int, stamp: float, position=(0.0, 0.0), yaw=0.0, depth=None) ->
 
 
 def test_pilot_flies_as_in_evaluation_and_holds_on_bad_observations(session, fresh_checkpoint):
-    agent, cfg, version = load_policy(fresh_checkpoint)
-    core = PilotCore(agent, cfg, PilotConfig(rate_hz=10.0, dt=0.5))
-    pilot = Pilot(session, VEHICLE, core, version, log=lambda m: None)
+    policy = load_policy(fresh_checkpoint)
+    core = PilotCore(policy, PilotConfig(rate_hz=10.0, dt=0.5))
+    pilot = Pilot(session, VEHICLE, core, policy.step, log=lambda m: None)
     got: list[P.Command] = []
     session.declare_subscriber(P.VehicleKeys(VEHICLE).command,
                                lambda s: got.append(P.decode(s.payload.to_bytes(), "command")))
@@ -398,8 +403,8 @@ def test_pilot_flies_as_in_evaluation_and_holds_on_bad_observations(session, fre
 
 
 def test_master_switches_sub_policy_only_every_n_decisions():
-    agent, cfg, _ = load_policy(MODEL)  # a trained master: it does use its sub-policies
-    core = PilotCore(agent, cfg, PilotConfig())
+    cfg = (policy := load_policy(MODEL)).cfg  # a trained master: it does use its sub-policies
+    core = PilotCore(policy, PilotConfig())
     rng = np.random.default_rng(1)
     picks = []
     for k in range(40):
@@ -412,6 +417,65 @@ def test_master_switches_sub_policy_only_every_n_decisions():
     assert len(set(picks)) > 1, "the master should pick different sub-policies over random scenes"
 
 
+def test_a_model_flies_with_the_normalisation_it_was_trained_with(tmp_path):
+    """The B-trained model, flown by the pilot with no --env, decides as
+    `navctl eval --env B` does on the same episode (a pilot that normalised
+    the goal distance by scene A's size, the old default, does not)."""
+    from navctl.common.acting import AgentPolicy
+    from navctl.common.env import UAVNavEnv
+
+    policy = load_policy(MODEL.parent / "htaradrq-B-cpu")
+    assert policy.observation.scenes == "B"
+    pilot, wrong = PilotCore(policy, PilotConfig()), PilotCore(load_policy(MODEL.parent / "htaradrq-B-cpu"),
+                                                             PilotConfig(), "A")
+    env = UAVNavEnv("B", height=policy.cfg.height, width=policy.cfg.width)
+    twin = AgentPolicy(checkpoint.load_agent(MODEL.parent / "htaradrq-B-cpu"))
+    obs, _ = env.reset(seed=3)
+    twin.reset()
+    same = differ = 0
+    for k in range(40):
+        action = twin.act(obs)
+        raw = P.Observation(VEHICLE, k, 0.0, env.world.depth(env.x, env.y, env.yaw).astype(np.float32),
+                            float(env.cfg.far), np.array([env.x, env.y, 1.5]), env.yaw)
+        goal = (float(env.goal[0]), float(env.goal[1]))
+        v, w = pilot.decide(raw, goal, fresh=k == 0), wrong.decide(raw, goal, fresh=k == 0)
+        assert v.yaw_rate_deg == pytest.approx(float(action[0]) * 60.0, abs=1e-3), k
+        same += 1
+        differ += abs(w.yaw_rate_deg - v.yaw_rate_deg) > 1e-3
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            break
+    env.close()
+    assert same >= 10 and differ > 0, (same, differ)
+
+
+def test_a_checkpoint_says_how_to_fly_it_or_is_refused(tmp_path):
+    """A policy exported from a run carries the run's normalisation; a
+    checkpoint of an older navctl gets it from its run.json, and one with
+    neither is refused, naming what is missing."""
+    from navctl.common import runfolder
+
+    cfg = preset("cpu", "htaradrq")
+    run = tmp_path / "run"
+    runfolder.create(run, cfg, "C", 0, "serial")
+    checkpoint.save(run, 5, Agent.fresh(cfg).modules(), {}, {}, cfg)
+    assert checkpoint.normalisation(run) == _norm(cfg, "C")
+    checkpoint.save_policy(run, tmp_path / "shipped")
+    assert load_policy(tmp_path / "shipped").observation == _norm(cfg, "C")
+    old = tmp_path / "old"
+    checkpoint.save(old, 5, Agent.fresh(cfg).modules(), {}, {}, cfg)   # no run.json, no record
+    with pytest.raises(checkpoint.CheckpointError, match="does not record the observation normalisation"):
+        load_policy(old)
+    (old / "run.json").write_text(json.dumps({"algo": "htaradrq", "env": "B", "seed": 0}))   # an older run's
+    assert load_policy(old).observation == _norm(cfg, "B")
+    several = tmp_path / "joint"
+    runfolder.create(several, cfg, "A,B,C", 0, "distributed", "j")
+    checkpoint.save(several, 5, Agent.fresh(cfg).modules(), {}, {}, cfg)
+    with pytest.raises(ValueError, match="trained on A,B,C: name the scene"):
+        PilotCore(load_policy(several), PilotConfig())
+    assert PilotCore(load_policy(several), PilotConfig(), "b").distance_scale == _norm(cfg, "B").distance_scale["B"]
+
+
 # -- ONNX ----------------------------------------------------------------------
 
 
@@ -421,9 +485,9 @@ def test_onnx_policy_equals_torch(tmp_path, algo):
 
     cfg = preset("cpu", algo)
     agent = Agent.fresh(cfg, seed=5)
-    checkpoint.save(tmp_path / "run", 3, agent.modules(), {}, {}, cfg)
+    checkpoint.save(tmp_path / "run", 3, agent.modules(), {}, {}, cfg, observation=_norm(cfg, "C"))
     meta = export(tmp_path / "run", tmp_path / "p.onnx")
-    assert meta["step"] == 3
+    assert meta["step"] == 3 and OnnxAgent(tmp_path / "p.onnx").observation == _norm(cfg, "C")
     torch_agent, onnx_agent = checkpoint.load_agent(tmp_path / "run"), OnnxAgent(tmp_path / "p.onnx")
     rng = np.random.default_rng(2)
     worst = 0.0
@@ -451,11 +515,11 @@ sys.modules["torch"] = None  # any torch import now fails
 import numpy as np
 from navctl.common import protocol as P
 from navctl.deploy.pilot import PilotConfig, PilotCore, load_policy
-agent, cfg, version = load_policy({str(onnx)!r}, "onnx")
-core = PilotCore(agent, cfg, PilotConfig())
+policy = load_policy({str(onnx)!r}, "onnx")
+core = PilotCore(policy, PilotConfig())
 o = P.Observation("v", 0, 0.0, np.full((72, 128), 4.0, np.float32), 10.0, np.zeros(3), 0.0)
 v = core.decide(o, (5.0, 5.0), fresh=True)
-print(version, -60 <= v.yaw_rate_deg <= 60, v.attention.shape)
+print(policy.step, -60 <= v.yaw_rate_deg <= 60, v.attention.shape)
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
@@ -470,7 +534,7 @@ def test_fly_reaches_the_goal_in_an_open_scene_and_the_recording_replays(tmp_pat
     each its own process; then the flight log re-run offline."""
     flight, report = tmp_path / "flight.mcap", tmp_path / "fly.json"
     out = subprocess.run([NAVCTL, "deploy", "fly", "--env", "open", "-c", str(MODEL), "--seed", "1",
-                          "--record", str(flight), "--json", str(report)], capture_output=True, text=True,
+                          "--record", str(flight), "--out", str(report)], capture_output=True, text=True,
                          timeout=240)
     assert out.returncode == 0, out.stdout + out.stderr
     r = json.loads(report.read_text())
@@ -486,10 +550,11 @@ def test_fly_reaches_the_goal_in_an_open_scene_and_the_recording_replays(tmp_pat
     schemas = {s.name for s in summary.schemas.values()}
     assert "foxglove.RawImage" in schemas and "navctl.Command" in schemas
     assert {c.message_encoding for c in summary.channels.values()} == {"json"}
-    rep = subprocess.run([NAVCTL, "deploy", "replay", str(flight), "-c", str(MODEL), "--env", "open",
-                          "--json", str(tmp_path / "replay.json")], capture_output=True, text=True, timeout=120)
+    # the recording holds the pilot's normalisation (the open arena's size): no --env needed to replay it
+    rep = subprocess.run([NAVCTL, "deploy", "replay", str(flight), "-c", str(MODEL), "--json"],
+                         capture_output=True, text=True, timeout=120)
     assert rep.returncode == 0, rep.stdout + rep.stderr
-    back = json.loads((tmp_path / "replay.json").read_text())
+    back = json.loads(rep.stdout)
     assert back["identical"] and back["decisions"] >= 10 and back["missing_observations"] == 0
     # a different policy on the same observations does differ, and says where
     other = subprocess.run([NAVCTL, "deploy", "replay", str(flight), "-c", str(MODEL), "--env", "A"],

@@ -190,7 +190,7 @@ def observation(seq=4) -> P.Observation:
 
 def command(seq=7) -> P.Command:
     return P.Command("uav-1", "p1", seq, 1.7e9, -30.5, 1.0, False, "", 60023, 2,
-                     np.array([0.1, 0.2, 0.3, 0.4], np.float32), 11, 5, False, np.array([3.0, -4.0]))
+                     np.array([0.1, 0.2, 0.3, 0.4], np.float32), 11, 5, False, np.array([3.0, -4.0]), 31.24)
 
 
 def vehicle_messages() -> list:
@@ -239,7 +239,10 @@ def vehicle_bad_payloads() -> list[tuple[str, bytes, str, str]]:
     variant("cmd nan yaw rate", command(), "yaw_rate_deg: non-finite", yaw_rate_deg=float("nan"))
     variant("cmd inf speed", command(), "speed: non-finite", speed=float("inf"))
     variant("cmd negative speed", command(), "negative forward speed", speed=-1.0)
-    variant("cmd version 2", command(), "schema version 2", v=2)
+    variant("cmd other schema version", command(), f"schema version {P.SCHEMA_VERSION + 1}", v=P.SCHEMA_VERSION + 1)
+    variant("cmd zero distance scale", command(), "distance scale of 0", distance_scale=0.0)
+    variant("cmd huge distance scale", command(), "distance scale of 3e+38", distance_scale=3e38)
+    variant("cmd no distance scale", command(), "distance_scale: expected float", distance_scale=None)
     variant("cmd hold as int", command(), "hold: expected bool", hold=1)
     variant("cmd bad pilot id", command(), "must be 1-64", pilot="p/1")
     variant("cmd obs_seq below -1", command(), "below -1", obs_seq=-2)

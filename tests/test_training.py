@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from navctl.common import checkpoint
+from navctl.common import checkpoint, runfolder
 from navctl.common.config import preset
 from navctl.learner.core import HTARADrQ
 from navctl.learner.serial import evaluate, train_serial
@@ -98,7 +98,7 @@ def test_checkpoint_resume_keeps_counters_and_outputs(tmp_path):
     cont = train_serial(quick("htaradrq", total_steps=400), "open", run, seed=0, resume=True, log=quiet)
     assert cont.counters.env_steps >= 400 and cont.counters.episodes > before.episodes
     assert cont.counters.version > before.version
-    with pytest.raises(checkpoint.CheckpointError, match="already holds a run"):
+    with pytest.raises(runfolder.RunError, match="already holds a run"):
         train_serial(cfg, "open", run, seed=0, log=quiet)
 
 

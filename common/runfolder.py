@@ -1,0 +1,90 @@
+"""A training run's folder: its layout, its metadata, and the rules for
+starting and resuming one. Everything that creates or reads a run's
+metadata comes here; the checkpoints inside are navctl.common.checkpoint's.
+
+    RUN/config.json       the TrainConfig the run was started with
+    RUN/run.json          algorithm, scenes, seed, mode, name on the bus and
+                          the observation normalisation (RunMeta)
+    RUN/metrics.jsonl     progress and evaluation records (navctl.learner.metrics)
+    RUN/tb/               TensorBoard scalars
+    RUN/checkpoints/      step_*/ folders and `latest` (navctl.common.checkpoint)
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from navctl.common.config import TrainConfig
+from navctl.common.envconfig import Normalisation
+from navctl.common.files import write_atomic
+
+CONFIG = "config.json"
+META = "run.json"
+METRICS = "metrics.jsonl"
+TENSORBOARD = "tb"
+CHECKPOINTS = "checkpoints"
+
+
+class RunError(ValueError):
+    """A run folder that cannot be started or read as asked, in words."""
+
+
+@dataclass(frozen=True)
+class RunMeta:
+    """run.json: what a run flies and how it was started."""
+
+    algo: str
+    env: str                      # a scene, or a comma list the actors are spread over
+    seed: int
+    mode: str                     # "serial" or "distributed"
+    observation: Normalisation
+    run: str | None = None        # its name on the bus (distributed)
+
+    def to_json(self) -> str:
+        doc: dict[str, Any] = {"algo": self.algo, "env": self.env, "seed": self.seed, "mode": self.mode,
+                               "observation": self.observation.to_dict()}
+        if self.run is not None:
+            doc["run"] = self.run
+        return json.dumps(doc, indent=1) + "\n"
+
+
+def holds_run(out: Path) -> bool:
+    """True once a run in `out` has written a checkpoint."""
+    return (Path(out) / CHECKPOINTS / "latest").exists()
+
+
+def create(out: Path, cfg: TrainConfig, env: str, seed: int, mode: str, run: str | None = None) -> RunMeta:
+    """Start a run in `out`: its config and metadata, each written whole.
+    Refused where `out` already holds a run (resume it, or choose another)."""
+    out = Path(out)
+    if holds_run(out):
+        raise RunError(f"{out} already holds a run: pass --resume or another --out")
+    meta = RunMeta(cfg.algo.name, env, seed, mode, Normalisation.of(env, cfg.height, cfg.width, cfg.net.frames), run)
+    write_atomic(out / CONFIG, cfg.to_json())
+    write_atomic(out / META, meta.to_json())
+    return meta
+
+
+def read(out: Path, cfg: TrainConfig | None = None) -> RunMeta:
+    """The run's metadata. A run.json from before the normalisation was
+    recorded gets it rebuilt from its scenes and `cfg` (the run's config,
+    read from config.json when not given)."""
+    path = Path(out) / META
+    try:
+        doc = json.loads(path.read_text())
+        env, seed, algo = str(doc["env"]), int(doc["seed"]), str(doc.get("algo", "?"))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RunError(f"{path} does not say the run's scenes and seed: {e}") from None
+    try:
+        if "observation" in doc:
+            obs = Normalisation.from_dict(doc["observation"])
+        else:
+            if cfg is None:
+                cfg = TrainConfig.from_dict(json.loads((Path(out) / CONFIG).read_text()))
+            obs = Normalisation.of(env, cfg.height, cfg.width, cfg.net.frames)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RunError(f"{path}: no observation normalisation can be read or rebuilt for it: {e}") from None
+    return RunMeta(algo, env, seed, str(doc.get("mode", "serial")), obs, doc.get("run"))
