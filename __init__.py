@@ -6,7 +6,7 @@ navctl/ObstacleCourse-v0 (A), navctl/Corridor-v0 (B), navctl/PowerPlant-v0 (C)
 and navctl/OpenField-v0.
 """
 
-from navctl.common.registration import register_envs
+from navctl.common.sim.registration import register_envs
 
 __version__ = "0.1.0"
 

@@ -28,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from navctl.common import protocol as P
-from navctl.common.bus import free_tcp_endpoint, open_session
-from navctl.common.config import TrainConfig, preset, variant_of
-from navctl.common.env_bench import machine_info
+from navctl.common.algorithm.config import TrainConfig, preset, variant_of
+from navctl.common.sim.bench import machine_info
+from navctl.common.wire import protocol as P
+from navctl.common.wire.bus import free_tcp_endpoint, open_session
 
 BATCH = P.MAX_BATCH  # transitions per message: the most an actor may send
 
@@ -105,7 +105,7 @@ def ingestion(height: int, width: int, messages: int = 400) -> dict[str, Any]:
 def _receiver(endpoint: str, run: str, config: str, ready, times) -> None:
     import torch
 
-    from navctl.common.agent import Agent
+    from navctl.common.algorithm.agent import Agent
 
     torch.set_num_threads(1)
     agent = Agent.fresh(TrainConfig.from_dict(json.loads(config)))
@@ -124,7 +124,7 @@ def _receiver(endpoint: str, run: str, config: str, ready, times) -> None:
 
 
 def broadcast(preset_name: str, actors: int, repeats: int = 10) -> dict[str, Any]:
-    from navctl.common.agent import Agent
+    from navctl.common.algorithm.agent import Agent
 
     cfg = preset(preset_name, "htaradrq")
     blob = Agent.fresh(cfg).weights_blob()
@@ -165,12 +165,11 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float,
                 threads: int | None = None) -> dict[str, Any]:
     """A learner and `actors` actor processes for `seconds`; the figures from
     the learner's status and the actors' stats over the last two thirds."""
-    from navctl.actors.supervisor import Supervisor, actor_specs
-    from navctl.learner.service import Learner, LearnerOptions
-
     import torch
 
+    from navctl.actors.supervisor import Supervisor, actor_specs
     from navctl.common.threads import decide
+    from navctl.learner.service import Learner, LearnerOptions
 
     threads = decide("learner", others=actors, requested=threads).torch_threads   # as `train --actors N` decides
     torch.set_num_threads(threads)
@@ -206,7 +205,7 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float,
 
 def bench_system(env: str = "A", actor_counts=(1, 2, 4), seconds: float = 60.0, variant: str = "paper",
                  threads: int | None = None, sets: dict[str, Any] | None = None) -> dict[str, Any]:
-    from navctl.common.env_bench import bench_one
+    from navctl.common.sim.bench import bench_one
 
     train = preset("cpu", "htaradrq", variant, **{"seed_steps": 500, **(sets or {}), "total_steps": 10 ** 9})
     rows = [_system_run(train, env, n, seconds, threads) for n in actor_counts]

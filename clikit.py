@@ -1,5 +1,8 @@
-"""What every navctl command shares: failing with a message, writing JSON
-reports, stopping on signals, and the bus options."""
+"""What every navctl command shares: its options, failing with one line
+(every room raises ValueError with the reason, a command turns it into
+`error: ...` and exit 2), giving a result (--json / --out), stopping on
+signals, and the bus options. The commands themselves are faces in each
+room (`*/commands.py`), wired together in navctl.cli."""
 
 from __future__ import annotations
 
@@ -97,3 +100,96 @@ def default_connect(connect: list[str], zenoh_config: Optional[Path]) -> list[st
     """Explicit endpoints, else the config file's, else the local learner's or
     router's (tcp/127.0.0.1:7447)."""
     return connect or ([] if zenoh_config else ["tcp/127.0.0.1:7447"])
+
+
+# actor processes one command starts on one host: each is a pybullet scene and a
+# policy (~150 MB); a larger fleet is several hosts' `navctl actors`
+MAX_LOCAL_ACTORS = 128
+EnvOpt = typer.Option("A", "--env", "-e", help="scene: A, B, C, open (or its name / gymnasium id)")
+SeedOpt = typer.Option(0, "--seed", help="seed of the first episode (episode k uses seed+k)")
+LayoutOpt = typer.Option(0, "--layout-seed", help="layout of the scene; other seeds give unseen layouts")
+RunOpt = typer.Option(..., "--run", help="the run's name on the bus (letters, digits, _ and -)")
+AlgoOpt = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, htaradrq or switches a+b")
+SetOpt = typer.Option([], "--set", help="override a config field: key=value or net.key=value")
+VariantOpt = typer.Option("paper", "--variant", help="paper (the paper's update) or fast (one augmented view "
+                          "each, Eq. 2's estimates on one target trunk: docs/performance.md)")
+
+
+def make_env(scene: str, height: int, width: int, layout_seed: int = 0):
+    """The env of a scene, or one line and exit 2 for a name that is none."""
+    from navctl.common.sim.env import UAVNavEnv
+
+    try:
+        return UAVNavEnv(scene, height=height, width=width, layout_seed=layout_seed)
+    except ValueError as e:
+        fail(str(e))
+
+
+def scenes(env: str, actors: int | None = None) -> list[str]:
+    """navctl.common.sim.scenes.scene_list, or one line and exit 2."""
+    from navctl.common.sim.scenes import scene_list
+
+    try:
+        return scene_list(env, actors)
+    except ValueError as e:
+        fail(str(e))
+
+
+def parse_sets(items: list[str]) -> dict:
+    """--set items as config overrides, or one line and exit 2."""
+    from navctl.common.algorithm.config import parse_sets as parse
+
+    try:
+        return parse(items)
+    except ValueError as e:
+        fail(str(e))
+
+
+def run_config(algo: str, preset: str, steps: Optional[int], items: list[str], resume: bool, out: Path,
+               variant: str = "paper"):
+    """The run's TrainConfig: a preset in a variant with --set overrides, or on
+    --resume the checkpoint's own config with them (networks cannot change
+    then; the variant is in the config's fields)."""
+    from navctl.common.algorithm import checkpoint
+    from navctl.common.algorithm.config import preset as make_preset
+    from navctl.common.algorithm.config import resumed
+
+    overrides = parse_sets(items)
+    if steps is not None:
+        overrides["total_steps"] = steps
+    try:
+        return resumed(checkpoint.config_of(out), overrides) if resume else \
+            make_preset(preset, algo, variant, **overrides)
+    except (ValueError, TypeError) as e:   # CheckpointError is a ValueError
+        fail(str(e))
+
+
+def torch_threads(role: str, others: int, requested: Optional[int]):
+    """This process's torch threads (navctl.common.threads), decided and
+    applied before torch is imported, and said on the first line."""
+    from navctl.common.threads import start
+
+    return start(role, others, requested, typer.echo)
+
+
+def check_device(name: str) -> str:
+    """A torch device this machine has, or one line and exit 2."""
+    from navctl.learner.core import check_device as check
+
+    try:
+        return check(name)
+    except ValueError as e:
+        fail(str(e))
+
+
+def diverged(e: Exception) -> None:
+    """Training that cannot go on (updates keep failing): one line, exit 1."""
+    say_error(f"training stopped: {e}")
+    raise typer.Exit(1)
+
+
+def give_evaluation(doc: dict, as_json: bool, out: Optional[Path]) -> None:
+    """One evaluation result (`navctl eval`, `env rollout`), as give_result gives it."""
+    from navctl.common.evaluation import summary
+
+    give_result(doc, as_json, out, lambda: [typer.echo(line) for line in summary(doc)])

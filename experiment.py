@@ -2,7 +2,7 @@
 scenes A, B and C as one written-down protocol that anyone can rerun.
 
 Every run is a folder `ROOT/<name>` trained with the distributed trainer
-(`navctl train --actors N`), resumable across sessions (checkpoints every
+(`navctl train --actors N`), resumable across sittings and machines (checkpoints every
 5,000 steps and on Ctrl-C; `run` picks up where a folder stopped), followed by
 the final 100-episode test per scene it is judged on (`navctl eval`), written
 as `test-<scene>.json` beside it. A run is done when both exist. Run folders
@@ -37,20 +37,23 @@ from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from navctl.common.algorithm import config
 from navctl.common.files import write_atomic
 
-ALGOS = ("sac", "drq", "adrq", "taradrq", "htaradrq")
+ALGOS = tuple(config.ALGOS)
 BASELINES = ("random", "greedy")
 SCENES = ("A", "B", "C")
-# Table III: (hierarchical, recurrence, attention, averaged) -> switch spec
-TABLE_III = {
-    (False, False, False, False): "drq",
-    (True, False, False, False): "augment+hierarchical",
-    (True, True, False, False): "augment+hierarchical+recurrent",
-    (True, True, True, False): "augment+hierarchical+recurrent+attention",
-    (True, False, False, True): "augment+hierarchical+averaged",
-    (True, True, True, True): "htaradrq",
-}
+
+
+def _spec(sw: config.Switches) -> str:
+    """A Table III row as `navctl train --algo` takes it, the switches in the
+    table's column order (the run names derive from it)."""
+    return sw.name if sw.name in config.ALGOS else \
+        "+".join(["augment", *(c for c in config.TABLE_III_COLUMNS if getattr(sw, c))])
+
+
+# Table III: its columns' flags -> the row's switch spec
+TABLE_III = {tuple(getattr(sw, c) for c in config.TABLE_III_COLUMNS): _spec(sw) for sw in config.TABLE_III.values()}
 ABLATION_SCENES = ("A", "B")
 UNSEEN_LAYOUTS = (1, 2, 3)
 TEST_EPISODES = 100
@@ -92,7 +95,7 @@ def protocol() -> list[RunSpec]:
         for algo in ALGOS:
             seeds = (0, 1, 2) if env == "A" and algo in ("htaradrq", "drq") else (0,)
             runs += [RunSpec(f"{algo}-{env}-s{s}", algo, env, s, "main") for s in seeds]
-    # Table III's four other rows on A (the issue's minimum) and on B, where DrQ and HTARADrQ part
+    # Table III's four other rows on A and on B, where DrQ and HTARADrQ part
     runs += [RunSpec(f"{_slug(spec)}-{env}-s0", spec, env, 0, "ablation") for env in ABLATION_SCENES
              for spec in TABLE_III.values() if spec not in ALGOS]
     runs.append(RunSpec("htaradrq-ABC-s0", "htaradrq", "A,B,C", 0, "joint"))
@@ -264,10 +267,10 @@ def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = 
     `candidates` checkpoints on `episodes` validation episodes (so the choice
     never sees the test), exported policy-only to `out`, then tested on the
     protocol's test episodes (seed 0) with the figure in `out/EVAL.json`."""
-    from navctl.common import checkpoint
-    from navctl.common.agent import AgentPolicy
-    from navctl.common.baselines import run_episodes
-    from navctl.common.env import UAVNavEnv
+    from navctl.common.algorithm import checkpoint
+    from navctl.common.algorithm.agent import AgentPolicy
+    from navctl.common.evaluation import run_episodes
+    from navctl.common.sim.env import UAVNavEnv
 
     spec = next((r for r in protocol() if r.name == name), None)
     if spec is None or not spec.trains or "," in spec.env:
@@ -430,9 +433,9 @@ def _attention(root: Path, out: Path, tests: dict, drawable: set[str]) -> list[s
     each scene's tested htaradrq run (seed 0), on its first test episode;
     a run in the record alone (`drawable` lacks it) keeps the figures an
     earlier report drew from its checkpoint."""
-    from navctl.common import checkpoint
-    from navctl.common.env import UAVNavEnv
+    from navctl.common.algorithm import checkpoint
     from navctl.common.figures import MOMENTS, attention_moment
+    from navctl.common.sim.env import UAVNavEnv
 
     lines = []
     for scene in SCENES:

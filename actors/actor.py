@@ -7,7 +7,7 @@ so its Zenoh session is its own):
    learner answers a query on the weights key at once and re-publishes every
    W updates; the weights carry the run's config, so an actor needs nothing
    but the run name to build matching networks;
-2. fly episodes with the shared episode loop (navctl.common.rollout): random
+2. fly episodes with the shared episode loop (navctl.common.algorithm.rollout): random
    actions while the learner is in its seed phase, then the policy with the
    learner's epsilon; newer weights are applied between steps;
 3. cut the stream into `Experience` batches and send them while the learner
@@ -40,12 +40,12 @@ import numpy as np
 import zenoh
 
 from navctl.actors.experience import ExperienceBatcher
-from navctl.common import protocol as P
-from navctl.common.agent import Agent, AgentPolicy
-from navctl.common.baselines import EVAL_SEED, run_episodes
-from navctl.common.config import TrainConfig
-from navctl.common.env import UAVNavEnv
-from navctl.common.rollout import run_episode
+from navctl.common.algorithm.agent import Agent, AgentPolicy
+from navctl.common.algorithm.config import TrainConfig
+from navctl.common.algorithm.rollout import run_episode
+from navctl.common.evaluation import EVAL_SEED, run_episodes
+from navctl.common.sim.env import UAVNavEnv
+from navctl.common.wire import protocol as P
 
 WAIT_S = 0.01
 ACTOR_EXPOSES = "send these actors weights (the policy they fly) and flow control"
@@ -431,7 +431,7 @@ def actor_main(spec: ActorSpec) -> None:
     exit code 3 asks the supervisor for a restart (the run's config changed)."""
     import torch
 
-    from navctl.common.bus import open_session
+    from navctl.common.wire.bus import open_session
 
     torch.set_num_threads(1)  # N actors share the machine's cores with the learner
     stop = threading.Event()

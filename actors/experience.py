@@ -14,7 +14,8 @@ from typing import Callable
 
 import numpy as np
 
-from navctl.common.protocol import Experience
+from navctl.common.sim.observation import STATE_SIZE
+from navctl.common.wire.protocol import Experience
 
 
 class ExperienceBatcher:
@@ -30,7 +31,7 @@ class ExperienceBatcher:
         self.master: list[tuple[int, int, int, float, bool, bool, int]] = []
         self.first_version: int | None = None
 
-    # -- the Sink protocol (navctl.common.rollout) ------------------------------
+    # -- the Sink protocol (navctl.common.algorithm.rollout) ------------------------------
 
     def add_obs(self, frame: np.ndarray, state: np.ndarray, prev: int | None) -> int:
         oid = self.next_id
@@ -71,7 +72,7 @@ class ExperienceBatcher:
         msg = Experience(
             actor=self.actor, incarnation=self.incarnation, seq=self.seq, policy_version=version,
             obs_ids=i8(col(obs, 0)), prev_ids=i8(col(obs, 1)), frames=frames.astype(np.uint8),
-            states=np.asarray(col(obs, 3), np.float32).reshape(-1, 3),
+            states=np.asarray(col(obs, STATE_SIZE), np.float32).reshape(-1, STATE_SIZE),
             sub_obs=i8(col(sub, 0)), sub_next=i8(col(sub, 1)), sub_policy=np.asarray(col(sub, 2), np.int8),
             action=np.asarray(col(sub, 3), np.float32).reshape(-1, 1),
             reward=np.asarray(col(sub, 4), np.float32), terminated=np.asarray(col(sub, 5), bool),

@@ -1,7 +1,7 @@
 """Spawn N actor processes, restart the ones that die, stop them all cleanly.
 
 The supervisor never opens a Zenoh session: a session does not survive fork
-(REFERENCES), so every actor is started with the spawn method and opens its
+(docs/references.md, "Sessions and fork"), so every actor is started with the spawn method and opens its
 own. A process that dies is restarted after a backoff that doubles with each
 quick failure (0.5 s, 1 s, 2 s ... up to 30 s) and resets once a process has
 lived a minute, so a crash loop does not spin the machine while a rare crash

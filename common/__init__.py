@@ -1,2 +1,3 @@
-"""What more than one side of navctl needs: scenes, the environment, and
-(later) networks, presets and the wire protocol."""
+"""What more than one side of navctl needs: the simulator (sim/), the
+algorithm's shared half (algorithm/), the wire (wire/), evaluation, the run
+folder, and small shared rules (threads, limits, atomic files, figures)."""

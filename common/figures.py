@@ -143,7 +143,7 @@ def attention_moment(agent, env, seed: int, moment: str, out: Path) -> str:
     """Fly one evaluation episode and draw the moment of it that is the most
     `straight` (smallest yaw rate), the sharpest `turn` or the `near`est to
     an obstacle (Figs. 7-9); returns the episode's outcome."""
-    from navctl.common.acting import AgentPolicy
+    from navctl.common.algorithm.acting import AgentPolicy
 
     policy = AgentPolicy(agent)
     obs, _ = env.reset(seed=seed)

@@ -1,25 +1,27 @@
 """A training run's folder: its layout, its metadata, and the rules for
 starting and resuming one. Everything that creates or reads a run's
-metadata comes here; the checkpoints inside are navctl.common.checkpoint's.
+metadata comes here; the checkpoints inside are navctl.common.algorithm.checkpoint's.
 
     RUN/config.json       the TrainConfig the run was started with
     RUN/run.json          algorithm, scenes, seed, mode, name on the bus and
                           the observation normalisation (RunMeta)
     RUN/metrics.jsonl     progress and evaluation records (navctl.learner.metrics)
     RUN/tb/               TensorBoard scalars
-    RUN/checkpoints/      step_*/ folders and `latest` (navctl.common.checkpoint)
+    RUN/checkpoints/      step_*/ folders and `latest` (navctl.common.algorithm.checkpoint)
 """
 
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from navctl.common.config import TrainConfig
-from navctl.common.envconfig import Normalisation
+from navctl.common.algorithm.config import TrainConfig
 from navctl.common.files import write_atomic
+from navctl.common.sim.observation import Normalisation
+from navctl.common.sim.scenes import scene_list
 
 CONFIG = "config.json"
 META = "run.json"
@@ -88,3 +90,26 @@ def read(out: Path, cfg: TrainConfig | None = None) -> RunMeta:
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise RunError(f"{path}: no observation normalisation can be read or rebuilt for it: {e}") from None
     return RunMeta(algo, env, seed, str(doc.get("mode", "serial")), obs, doc.get("run"))
+
+
+def scenes_and_seed(out: Path, resume: bool, env: str | None, seed: int | None) -> tuple[str, int]:
+    """What a run flies and its seed: those given (default A, 0), or on
+    resume the run's own. A resumed run keeps them: a scene list or seed
+    that differs is refused (a B run resumed on A would go on learning A
+    under B's name)."""
+    if not resume:
+        return env or "A", 0 if seed is None else seed
+    try:
+        meta = read(out)
+    except RunError as e:
+        raise RunError(f"--resume needs the run's scenes and seed: {e}") from None
+    if env is not None and scene_list(env) != scene_list(meta.env):
+        raise RunError(f"{out} trains on {meta.env}: --resume keeps its scenes (--env {env} refused)")
+    if seed is not None and seed != meta.seed:
+        raise RunError(f"{out} has seed {meta.seed}: --resume keeps it (--seed {seed} refused)")
+    return meta.env, meta.seed
+
+
+def bus_name(out: Path) -> str:
+    """A run name for the bus from its folder's name (letters, digits, _ and -)."""
+    return re.sub(r"[^A-Za-z0-9_-]", "-", Path(out).resolve().name)[:64] or "run"

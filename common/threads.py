@@ -1,6 +1,6 @@
 """How many torch threads a process takes, decided once at its start.
 
-Why this exists (README, "Learner speed"): torch starts one OpenMP thread per
+Why this exists (docs/performance.md, "Learner speed"): torch starts one OpenMP thread per
 core, and OpenMP threads spin while they wait. Beside any other busy process
 (actors, evaluators, a second `--jobs` run) a team of two spinning threads on
 two cores runs at a few percent of its speed, and one preempted member stalls
@@ -109,3 +109,17 @@ def keep_freed_memory() -> bool:
         return False
     return all(mallopt(param, value) == 1 for param, value in
                ((_M_MMAP_THRESHOLD, _MMAP_BYTES), (_M_TRIM_THRESHOLD, _KEEP_BYTES), (_M_TOP_PAD, 64 << 20)))
+
+
+def start(role: str, others: int, requested: int | None, say=print) -> ThreadPlan:
+    """Decide and apply this process's torch threads before torch is
+    imported, and say so: the first line every torch command prints."""
+    plan = apply(decide(role, others, requested))
+    say(plan.line())
+    return plan
+
+
+def busy_beside_learner(actors: int, scenes: int) -> int:
+    """The busy processes `navctl train` starts beside its learner: the
+    actors and one evaluation actor per scene (what its threads leave room for)."""
+    return actors + scenes

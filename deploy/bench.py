@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from navctl.common import checkpoint
-from navctl.common import protocol as P
-from navctl.common.agent import Agent
-from navctl.common.bus import free_tcp_endpoint, open_session
-from navctl.common.config import preset
-from navctl.common.envconfig import Normalisation
-from navctl.common.env_bench import machine_info
+from navctl.common.algorithm import checkpoint
+from navctl.common.algorithm.agent import Agent
+from navctl.common.algorithm.config import preset
+from navctl.common.sim.bench import machine_info
+from navctl.common.sim.observation import STATE_SIZE, Normalisation
+from navctl.common.wire import protocol as P
+from navctl.common.wire.bus import free_tcp_endpoint, open_session
 from navctl.deploy import mavlink as M
 from navctl.deploy.fly import free_udp_port
 from navctl.deploy.ground import Ground
@@ -63,11 +63,11 @@ def inference(run: Path, onnx: Path, steps: int) -> dict[str, dict]:
         rng = np.random.default_rng(0)
         h, w = agent.window.shape[1:]
         frames = [rng.random((1, h, w), dtype=np.float32) for _ in range(8)]
-        agent.reset({"depth": frames[0], "state": np.zeros(3, np.float32)})
+        agent.reset({"depth": frames[0], "state": np.zeros(STATE_SIZE, np.float32)})
         times = []
         for k in range(steps):
             t = time.perf_counter()
-            agent.observe({"depth": frames[k % 8], "state": np.zeros(3, np.float32)})
+            agent.observe({"depth": frames[k % 8], "state": np.zeros(STATE_SIZE, np.float32)})
             agent.act("eval")
             times.append(time.perf_counter() - t)
         out[runtime] = _quantiles(times[2:])

@@ -41,11 +41,10 @@ from typing import Callable
 
 import numpy as np
 
-from navctl.common import protocol as P
 from navctl.common.limits import within
+from navctl.common.wire import protocol as P
 from navctl.deploy import mavlink as M
 from navctl.deploy.safety import BRIDGE_LIMITS
-
 
 SEQ_WINDOW = 10_000  # commands a pilot's sequence may skip at once (17 min at 10 Hz)
 

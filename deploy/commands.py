@@ -27,7 +27,7 @@ def _session(connect: list[str], listen: list[str], zenoh_config: Optional[Path]
     then do)."""
     import zenoh
 
-    from navctl.common.bus import Exposed, open_session
+    from navctl.common.wire.bus import Exposed, open_session
 
     try:
         return open_session("peer", listen, default_connect(connect, zenoh_config) if not listen else connect,
@@ -47,7 +47,7 @@ def _xy(text: str, what: str) -> tuple[float, float]:
 
 
 def _check_vehicle(vehicle: str) -> None:
-    from navctl.common import protocol as P
+    from navctl.common.wire import protocol as P
 
     try:
         P.check_name("vehicle", vehicle)
@@ -149,7 +149,7 @@ def sim_vehicle(env: str = typer.Option("B", "--env", help="scene: A, B, C or op
                 zenoh_config: Optional[Path] = ZenohConfigOpt, insecure: bool = InsecureOpt) -> None:
     """A pybullet vehicle publishing observations like a real one; prints
     JSON lines (start, outcome) on stdout."""
-    from navctl.common.env import UAVNavEnv
+    from navctl.common.sim.env import UAVNavEnv
     from navctl.deploy import mavlink as M
     from navctl.deploy.sim_vehicle import BusInput, MavlinkAutopilot, SimVehicle
 
@@ -190,7 +190,7 @@ def control(action: str = typer.Argument(..., help="arm, disarm, offboard, hold,
             vehicle: str = VehicleOpt, connect: list[str] = ConnectOpt,
             zenoh_config: Optional[Path] = ZenohConfigOpt, insecure: bool = InsecureOpt) -> None:
     """Send one ground-control order to the vehicle's bridge."""
-    from navctl.common import protocol as P
+    from navctl.common.wire import protocol as P
     from navctl.deploy.ground import Ground
 
     _check_vehicle(vehicle)
@@ -233,7 +233,7 @@ def goal_cmd(xy: str = typer.Argument(..., help="X,Y in metres (ENU, the vehicle
 
 @deploy_app.command()
 def fly(env: str = typer.Option("B", "--env"), checkpoint_path: Optional[Path] = typer.Option(
-            None, "--checkpoint", "-c", help="default: models/htaradrq-ENV-cpu (else models/htaradrq-A-cpu)"),
+            None, "--checkpoint", "-c", help="default: the shipped htaradrq-ENV-cpu (else htaradrq-A-cpu; `navctl models`)"),
         seed: int = typer.Option(0, help="the episode (start and goal) to fly"),
         autopilot: str = typer.Option("px4", help="px4 or ardupilot conventions for the simulated autopilot"),
         runtime: str = typer.Option("torch", help="torch, or onnx (pass the .onnx file as --checkpoint)"),
@@ -242,7 +242,7 @@ def fly(env: str = typer.Option("B", "--env"), checkpoint_path: Optional[Path] =
         as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """The whole chain on this machine: simulated sensors -> bus -> pilot ->
     bus -> bridge -> MAVLink -> simulated autopilot; prints the outcome."""
-    from navctl.common.scenes import scene_spec
+    from navctl.common.sim.scenes import scene_spec
     from navctl.deploy.fly import fly as run
     from navctl.deploy.pilot import load_policy
 
@@ -251,11 +251,11 @@ def fly(env: str = typer.Option("B", "--env"), checkpoint_path: Optional[Path] =
     except ValueError as e:
         fail(str(e))
     if checkpoint_path is None:
-        models = Path(__file__).resolve().parent.parent / "models"
-        checkpoint_path = next((p for p in (models / f"htaradrq-{key}-cpu", models / "htaradrq-A-cpu") if p.exists()),
-                               None)
+        from navctl.deploy.models import ENV_VAR, for_scene
+
+        checkpoint_path = for_scene(key)
         if checkpoint_path is None:
-            fail("no shipped model found: pass --checkpoint RUN_OR_CHECKPOINT")
+            fail(f"no shipped model found (in ${ENV_VAR} or the package's models/): pass --checkpoint RUN")
     try:
         cfg = load_policy(checkpoint_path, runtime).cfg
     except ValueError as e:
@@ -325,3 +325,67 @@ def replay(flight: Path = typer.Argument(..., help="an MCAP file from `navctl de
     give_result({**asdict(report), "identical": report.identical}, as_json, out, summary)
     if not report.identical:
         raise typer.Exit(1)
+
+
+def bench_deploy(samples: int = typer.Option(40, min=5, help="decisions timed per network and runtime"),
+                 as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
+    """Observation -> command -> MAVLink latency on loopback (p50, p99), cpu
+    and paper networks, torch and onnxruntime pilots; and inference per step."""
+    from navctl.deploy.bench import bench_deploy as run
+    from navctl.deploy.bench import summary as line
+
+    report = run(samples, log=progress(as_json))
+
+    def summary() -> None:
+        for r in report["results"]:
+            typer.echo(line(r))
+        typer.echo(f"goal: p99 observation -> MAVLink below one control period ({report['control_period_ms']:.0f} ms): "
+                   f"{'met' if report['goal_met'] else 'NOT met'}")
+
+    give_result(report, as_json, out, summary)
+
+
+def models_cmd(as_json: bool = JsonOpt) -> None:
+    """The shipped policies (in $NAVCTL_MODELS, then the package's models/)
+    with the test figures of their EVAL.json."""
+    from navctl.deploy.models import folders, shipped
+
+    rows = shipped()
+
+    def summary() -> None:
+        typer.echo(f"{'model':<18}{'algo':<10}{'scene':<7}{'episodes':>9}{'success':>9}{'collision':>10}  folder")
+        for r in rows:
+            if "error" in r:
+                typer.echo(f"{r['name']:<18}{r['error']}")
+                continue
+            typer.echo(f"{r['name']:<18}{r['algo']:<10}{r['env']:<7}{r['episodes']:>9}{r['success_rate']:>9.0%}"
+                       f"{r['collision_rate']:>10.0%}  {r['path']}")
+        if not rows:
+            typer.echo(f"no models in {', '.join(map(str, folders()))}")
+
+    give_result({"folders": [str(f) for f in folders()], "models": rows}, as_json, None, summary)
+
+
+def export(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c", help="a run or checkpoint folder"),
+           onnx: Optional[Path] = typer.Option(None, "--onnx", help="write one ONNX graph here"),
+           policy: Optional[Path] = typer.Option(None, "--policy", help="write a policy-only checkpoint folder "
+                                                                        "here (what models/ ships)")) -> None:
+    """The acting networks alone: as one ONNX graph (config in its metadata)
+    for `navctl deploy pilot --runtime onnx` on a computer without torch,
+    and/or as a small checkpoint folder."""
+    from navctl.common.algorithm import checkpoint
+    from navctl.deploy.onnx_policy import export as run
+
+    if onnx is None and policy is None:
+        fail("say what to write: --onnx FILE and/or --policy DIR")
+    try:
+        if onnx is not None:
+            meta = run(checkpoint_path, onnx)
+            typer.echo(f"wrote {onnx} ({onnx.stat().st_size / 1e6:.1f} MB): {meta['config']['algo_name']} "
+                       f"step {meta['step']}")
+        if policy is not None:
+            ck = checkpoint.save_policy(checkpoint_path, policy)
+            size = sum(f.stat().st_size for f in ck.iterdir())
+            typer.echo(f"wrote {policy} ({size / 1e6:.1f} MB)")
+    except checkpoint.CheckpointError as e:
+        fail(str(e))

@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from navctl.common.bus import free_tcp_endpoint, open_session
-from navctl.common.env import UAVNavEnv
+from navctl.common.sim.env import UAVNavEnv
+from navctl.common.wire.bus import free_tcp_endpoint, open_session
 from navctl.deploy.ground import Ground
 
 VEHICLE = "sim"

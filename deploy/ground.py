@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from navctl.common import protocol as P
+from navctl.common.wire import protocol as P
 
 
 class Ground:

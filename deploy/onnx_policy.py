@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from navctl.common.acting import Acting
-from navctl.common.config import TrainConfig
-from navctl.common.envconfig import Normalisation
+from navctl.common.algorithm.acting import Acting
+from navctl.common.algorithm.config import TrainConfig
+from navctl.common.sim.observation import STATE_SIZE, Normalisation
 
 OPSET = 17
 META_KEY = "navctl"
@@ -33,7 +33,7 @@ def export(checkpoint_path: Path, out: Path) -> dict:
     import onnx
     import torch
 
-    from navctl.common import checkpoint
+    from navctl.common.algorithm import checkpoint
 
     agent = checkpoint.load_agent(checkpoint_path)
     cfg = agent.cfg
@@ -54,7 +54,7 @@ def export(checkpoint_path: Path, out: Path) -> dict:
             return q, torch.cat(actions, dim=1), torch.stack(attention, dim=1)
 
     frames = torch.zeros(1, cfg.net.frames, cfg.height, cfg.width, dtype=torch.uint8)
-    state = torch.zeros(1, 3)
+    state = torch.zeros(1, STATE_SIZE)
     out.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad(), warnings.catch_warnings():
         # the TorchScript exporter is deprecated in favour of one that needs

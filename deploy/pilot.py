@@ -28,11 +28,12 @@ from typing import Callable
 
 import numpy as np
 
-from navctl.common import protocol as P
-from navctl.common.acting import Acting
-from navctl.common.config import TrainConfig
-from navctl.common.envconfig import EnvConfig, Normalisation, state_vector
+from navctl.common.algorithm.acting import Acting
+from navctl.common.algorithm.config import TrainConfig
 from navctl.common.limits import within
+from navctl.common.sim.envconfig import EnvConfig
+from navctl.common.sim.observation import Normalisation, state_vector
+from navctl.common.wire import protocol as P
 from navctl.deploy.mavlink import wrap
 from navctl.deploy.safety import PILOT_RATE_HZ
 
@@ -81,7 +82,7 @@ def load_policy(path: Path, runtime: str = "torch") -> Policy:
         return Policy(agent, agent.cfg, agent.step, agent.observation)
     if runtime != "torch":
         raise ValueError(f"runtime must be torch or onnx, got {runtime!r}")
-    from navctl.common import checkpoint
+    from navctl.common.algorithm import checkpoint
 
     observation = checkpoint.normalisation(path)
     agent = checkpoint.load_agent(path)
@@ -139,7 +140,7 @@ class PilotCore:
 
     def observation(self, obs: P.Observation, goal: tuple[float, float]) -> dict[str, np.ndarray]:
         """A bus observation as the env's observation dict (depth in [0, 1],
-        the state of navctl.common.envconfig.state_vector)."""
+        the state of navctl.common.sim.envconfig.state_vector)."""
         depth = np.where(obs.depth >= obs.max_range, self.max_range, obs.depth)
         depth = resize_nearest(np.clip(depth / self.max_range, 0.0, 1.0), self.cfg.height, self.cfg.width)
         dx, dy = goal[0] - obs.position[0], goal[1] - obs.position[1]
@@ -168,10 +169,10 @@ class PilotCore:
 class Pilot:
     """PilotCore on the bus: observations and goals in, commands out."""
 
-    def __init__(self, session, vehicle: str, core: PilotCore, version: int, goal: tuple[float, float] | None = None,
+    def __init__(self, session, vehicle: str, core: PilotCore, step: int, goal: tuple[float, float] | None = None,
                  log: Callable[[str], None] = print):
         self.keys = P.VehicleKeys(vehicle)
-        self.vehicle, self.core, self.version, self.log = vehicle, core, version, log
+        self.vehicle, self.core, self.policy_step, self.log = vehicle, core, step, log
         self.goal = goal
         self.goal_seq = -1
         self.latest: P.Observation | None = None
@@ -261,7 +262,7 @@ class Pilot:
     def _publish(self, now: float) -> None:
         v = self.verdict
         msg = P.Command(self.vehicle, self.incarnation, self.seq, time.time(), v.yaw_rate_deg, v.speed, v.hold, v.reason,
-                        self.version, v.sub_policy, v.attention, v.obs_seq, v.decision, v.fresh,
+                        self.policy_step, v.sub_policy, v.attention, v.obs_seq, v.decision, v.fresh,
                         np.array(self.goal if self.goal is not None else (0.0, 0.0), np.float64),
                         self.core.distance_scale)
         self._pub.put(P.encode(msg))

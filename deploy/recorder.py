@@ -29,7 +29,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from navctl.common import protocol as P
+from navctl.common.wire import protocol as P
 
 RAW_IMAGE_SCHEMA = {
     "type": "object", "title": "foxglove.RawImage",

@@ -25,8 +25,8 @@ from typing import Callable
 
 import numpy as np
 
-from navctl.common import protocol as P
-from navctl.common.env import UAVNavEnv, fly
+from navctl.common.sim.env import UAVNavEnv, fly
+from navctl.common.wire import protocol as P
 from navctl.deploy import mavlink as M
 
 LAND_SPEED = 0.5   # m/s

@@ -6,7 +6,7 @@ so the window stays a consistent (shifted) view of one scene.
 The crop is one slice per sample of the padded uint8 batch: the same pixels
 as a gather with advanced indexing, at a fraction of its cost (no index
 tensors, no float copy of the batch), which matters because every update
-shifts four batches (README, "Learner speed")."""
+shifts four batches (docs/performance.md, "Learner speed")."""
 
 from __future__ import annotations
 

@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from navctl.common.config import VARIANTS, TrainConfig, preset
-from navctl.common.env_bench import machine_info
+from navctl.common.algorithm.config import VARIANTS, TrainConfig, preset
+from navctl.common.sim.bench import machine_info
 from navctl.learner.core import HTARADrQ
 
 
@@ -53,7 +53,7 @@ def fill_random(algo: HTARADrQ, rng: np.random.Generator, per_ring: int) -> None
 _WORKER = r"""
 import json, resource, sys, time
 import numpy as np, torch
-from navctl.common.config import preset
+from navctl.common.algorithm.config import preset
 from navctl.learner.core import HTARADrQ
 from navctl.learner.bench import fill_random
 spec = json.loads(sys.argv[1])
@@ -123,7 +123,7 @@ def update_flops(cfg: TrainConfig, device: str = "cpu") -> dict[str, float]:
     the LSTM's oneDNN kernel is not counted, so the figure is a floor."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from navctl.common import networks
+    from navctl.common.algorithm import networks
 
     fused, networks.FUSED_CONV_RELU = networks.FUSED_CONV_RELU, None  # the counter knows no fused kernel
     try:

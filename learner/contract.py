@@ -27,9 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from navctl.common.config import TrainConfig
-from navctl.common.envconfig import STATE_HIGH, STATE_LOW, EnvConfig
-from navctl.common.protocol import Experience, ProtocolError
+from navctl.common.algorithm.config import TrainConfig
+from navctl.common.sim.envconfig import EnvConfig
+from navctl.common.sim.observation import STATE_HIGH, STATE_LOW
+from navctl.common.wire.protocol import Experience, ProtocolError
 
 STATE_SLACK = 1e-5  # float32 rounding at the space's edges
 

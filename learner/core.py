@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from navctl.common.agent import Agent
-from navctl.common.config import TrainConfig
-from navctl.common import checkpoint
+from navctl.common.algorithm import checkpoint
+from navctl.common.algorithm.agent import Agent
+from navctl.common.algorithm.config import TrainConfig
 from navctl.learner.replay import REPLAY_FILE, Replay
 from navctl.learner.updates import BadUpdate, MasterLearner, SubLearner
 
@@ -179,3 +179,16 @@ class _AlphaHolder(torch.nn.Module):
     def load_state_dict(self, sd, strict: bool = True, assign: bool = False):  # type: ignore[override]
         with torch.no_grad():
             self.sub.log_alpha.copy_(sd["log_alpha"].reshape(()))
+
+
+def check_device(device: str) -> str:
+    """`device` if this machine has it (cpu, or cuda with a GPU), else ValueError."""
+    try:
+        dev = torch.device(device)
+    except RuntimeError as e:
+        raise ValueError(f"--device {device}: {e}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: this machine has no CUDA device (torch {torch.__version__})")
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {device}: use cpu or cuda")
+    return device

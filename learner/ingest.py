@@ -31,7 +31,7 @@ from array import array
 from dataclasses import dataclass, field
 from typing import Callable
 
-from navctl.common.protocol import Experience, ProtocolError
+from navctl.common.wire.protocol import Experience, ProtocolError
 from navctl.learner.contract import Contract
 from navctl.learner.replay import Replay
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import IO, Any, Callable
 
 from navctl.common import runfolder
-from navctl.common.baselines import EvalResult
+from navctl.common.evaluation import EvalResult
 
 
 class RecentRate:

@@ -1,7 +1,7 @@
 """Master and sub replay buffers that store every frame once.
 
-Why it looks like this (REFERENCES: DrQ-v2's replay leaked, stacking frames
-multiplies RAM by T x 2):
+Why it looks like this (docs/references.md, "DrQ-v2": its replay leaked, and stacking
+frames multiplies RAM by T x 2):
 - `FrameStore` keeps each observation once: a uint8 frame, the float32 state
   and a pointer to the previous observation of the same episode (itself at an
   episode start). A T-frame window is gathered by following the pointers, so
@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from navctl.common.config import TrainConfig
-from navctl.common.networks import STATE_DIM
+from navctl.common.algorithm.config import TrainConfig
+from navctl.common.sim.observation import STATE_SIZE
 
 REPLAY_FILE = "replay.npz"
 
@@ -71,7 +71,7 @@ class FrameStore(_Saved):
     def __init__(self, capacity: int, height: int, width: int):
         self.capacity = capacity
         self.frames = np.zeros((capacity, height, width), np.uint8)
-        self.states = np.zeros((capacity, STATE_DIM), np.float32)
+        self.states = np.zeros((capacity, STATE_SIZE), np.float32)
         self.prev = np.zeros(capacity, np.int64)
         self.count = 0  # observations ever added; an index is this counter's value
 
@@ -98,7 +98,7 @@ class FrameStore(_Saved):
         return (idx >= self.count - self.capacity) & (idx < self.count)
 
     def windows(self, idx: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndarray]:
-        """uint8 frames (B, T, H, W) and states (B, 3) of the windows ending at idx."""
+        """uint8 frames (B, T, H, W) and states (B, STATE_SIZE) of the windows ending at idx."""
         c = self.chain(idx, frames)
         return self.frames[c % self.capacity], self.states[np.asarray(idx) % self.capacity]
 
@@ -144,7 +144,7 @@ class TransitionRing(_Saved):
 @dataclass
 class Batch:
     frames: torch.Tensor       # (B, T, H, W) uint8
-    state: torch.Tensor        # (B, 3)
+    state: torch.Tensor        # (B, STATE_SIZE)
     action: torch.Tensor       # (B, 1) float, or (B,) int64 for the master
     reward: torch.Tensor       # (B, 1)
     next_frames: torch.Tensor

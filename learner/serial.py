@@ -1,6 +1,6 @@
 """Algorithm 1 in one process: `navctl train --serial`.
 
-Per env step (navctl.common.rollout): the agent acts (random in the seed
+Per env step (navctl.common.algorithm.rollout): the agent acts (random in the seed
 phase), the transition goes to the active sub-policy's ring, that sub-policy
 is updated `replay_ratio` times (on average: 0.25 is one update every fourth
 step); finished N-step segments go to the master ring (Eq. 8). At
@@ -15,14 +15,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from navctl.common.agent import AgentPolicy
-from navctl.common.baselines import EVAL_SEED, EvalResult, run_episodes
-from navctl.common.config import TrainConfig
-from navctl.common.env import UAVNavEnv
-from navctl.common import checkpoint, runfolder
+from navctl.common import runfolder
+from navctl.common.algorithm import checkpoint
+from navctl.common.algorithm.agent import AgentPolicy
+from navctl.common.algorithm.config import TrainConfig
+from navctl.common.algorithm.rollout import run_episode
+from navctl.common.evaluation import EVAL_SEED, EvalResult, run_episodes
+from navctl.common.sim.env import UAVNavEnv
 from navctl.learner.core import HTARADrQ
 from navctl.learner.metrics import Metrics
-from navctl.common.rollout import run_episode
+
 
 def evaluate(algo: HTARADrQ, env: UAVNavEnv, episodes: int, seed: int = EVAL_SEED) -> EvalResult:
     return run_episodes(env, AgentPolicy(algo.make_agent(seed)), episodes, seed)

@@ -42,10 +42,11 @@ from typing import Callable
 
 import numpy as np
 
-from navctl.common import checkpoint, runfolder
-from navctl.common import protocol as P
-from navctl.common.baselines import EvalResult
-from navctl.common.config import TrainConfig
+from navctl.common import runfolder
+from navctl.common.algorithm import checkpoint
+from navctl.common.algorithm.config import TrainConfig
+from navctl.common.evaluation import EvalResult
+from navctl.common.wire import protocol as P
 from navctl.learner.contract import Contract
 from navctl.learner.core import HTARADrQ, TrainingDiverged
 from navctl.learner.ingest import MAX_ACTORS, Ingest, RateLimiter
@@ -332,7 +333,7 @@ class Learner:
     def run(self, stop: Callable[[], bool] = lambda: False) -> HTARADrQ:
         """Serve until `stop()` or the run's env-step budget is reached; then
         finish the update in flight, checkpoint and close the session."""
-        from navctl.common.bus import open_session
+        from navctl.common.wire.bus import open_session
 
         opts, c = self.opts, self.algo.counters
         session = open_session("peer", opts.listen, opts.connect, opts.zenoh_config, insecure=opts.insecure,

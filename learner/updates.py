@@ -27,11 +27,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from navctl.common.config import TrainConfig
-from navctl.common.networks import Master, SubPolicy, encoder_input
+from navctl.common.algorithm.config import TrainConfig
+from navctl.common.algorithm.networks import Master, SubPolicy, encoder_input
 from navctl.learner.augment import random_shift
 from navctl.learner.replay import Batch
-
 
 MAX_LOSS = 1e8
 MAX_GRAD_NORM = 1e8

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 import navctl  # noqa: F401  (registers the gymnasium ids)
-from navctl.common.env import UAVNavEnv
-from navctl.common.scenes import Primitive, Scene, perimeter
+from navctl.common.sim.env import UAVNavEnv
+from navctl.common.sim.scenes import Primitive, Scene, perimeter
 
 SMALL = {"height": 36, "width": 64}
 

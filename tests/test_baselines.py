@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from navctl.common.baselines import GreedyPolicy, make_baseline, run_episodes
+from navctl.common.evaluation import run_episodes
+from navctl.common.sim.baselines import GreedyPolicy, make_baseline
 
 
 @pytest.mark.parametrize("key", ["A", "B", "C"])

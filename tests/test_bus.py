@@ -6,10 +6,10 @@ import multiprocessing as mp
 import time
 
 import zenoh
-
-from navctl.common import protocol as P
-from navctl.common.bus import free_tcp_endpoint, open_session
 from test_protocol import experience
+
+from navctl.common.wire import protocol as P
+from navctl.common.wire.bus import free_tcp_endpoint, open_session
 
 
 def _listener(endpoint: str, run: str, expect: int, out: "mp.Queue") -> None:

@@ -20,19 +20,19 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+from test_cli import NAVCTL
 
-from navctl.common import checkpoint
-from navctl.common import protocol as P
-from navctl.common.agent import Agent
-from navctl.common.bus import free_tcp_endpoint, open_session
-from navctl.common.config import preset
-from navctl.common.envconfig import Normalisation
+from navctl.common.algorithm import checkpoint
+from navctl.common.algorithm.agent import Agent
+from navctl.common.algorithm.config import preset
+from navctl.common.sim.observation import Normalisation
+from navctl.common.wire import protocol as P
+from navctl.common.wire.bus import free_tcp_endpoint, open_session
 from navctl.deploy import mavlink as M
 from navctl.deploy.bridge import Bridge, BridgeConfig
 from navctl.deploy.fly import free_udp_port
 from navctl.deploy.pilot import Pilot, PilotConfig, PilotCore, load_policy
 from navctl.deploy.sim_vehicle import MavlinkAutopilot
-from test_cli import NAVCTL
 
 VEHICLE = "uav-1"
 MODEL = Path(__file__).resolve().parent.parent / "models" / "htaradrq-A-cpu"
@@ -381,7 +381,7 @@ def test_pilot_flies_as_in_evaluation_and_holds_on_bad_observations(session, fre
         assert not c.hold and c.speed == 1.0 and c.decision == k + 1 and c.fresh == (k == 0)
         assert c.yaw_rate_deg == pytest.approx(float(d.action[0]) * 60.0, abs=1e-4)
         assert c.sub_policy == d.sub_policy and c.attention.shape == (4,)
-        assert c.policy_version == 7 and c.obs_seq == k + 1
+        assert c.policy_step == 7 and c.obs_seq == k + 1
     # stale, malformed and non-finite observations: hold, never a guess
     stamp = clock[0] + 0.1                            # newer than the last, but late: 2 s on the pilot's clock
     assert feed(obs_msg(20, stamp), advance=2.0).reason == "stale-observation"
@@ -421,8 +421,8 @@ def test_a_model_flies_with_the_normalisation_it_was_trained_with(tmp_path):
     """The B-trained model, flown by the pilot with no --env, decides as
     `navctl eval --env B` does on the same episode (a pilot that normalised
     the goal distance by scene A's size, the old default, does not)."""
-    from navctl.common.acting import AgentPolicy
-    from navctl.common.env import UAVNavEnv
+    from navctl.common.algorithm.acting import AgentPolicy
+    from navctl.common.sim.env import UAVNavEnv
 
     policy = load_policy(MODEL.parent / "htaradrq-B-cpu")
     assert policy.observation.scenes == "B"
@@ -513,7 +513,7 @@ def test_onnx_pilot_runs_without_torch(tmp_path, fresh_checkpoint):
 import sys
 sys.modules["torch"] = None  # any torch import now fails
 import numpy as np
-from navctl.common import protocol as P
+from navctl.common.wire import protocol as P
 from navctl.deploy.pilot import PilotConfig, PilotCore, load_policy
 policy = load_policy({str(onnx)!r}, "onnx")
 core = PilotCore(policy, PilotConfig())
@@ -715,7 +715,7 @@ def test_sim_vehicle_obeys_an_onnx_pilot_straight_from_the_bus(tmp_path):
         assert outcome["outcome"] == "arrival", outcome
         assert ground.wait(lambda g: g.command is not None, 5)
         trained_steps = int(checkpoint.read_state(MODEL)["step"])  # the exported policy's version
-        assert ground.command.policy_version == trained_steps and ground.command.attention.shape == (4,)
+        assert ground.command.policy_step == trained_steps and ground.command.attention.shape == (4,)
     finally:
         _stop(pilot, sim)
         ground.close()

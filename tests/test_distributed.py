@@ -16,23 +16,23 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from test_cli import NAVCTL
+from test_hostile import attack, memory_mb, unharmed
+from test_learning import TINY_NET
 
 from navctl.actors.experience import ExperienceBatcher
-from navctl.common import checkpoint
-from navctl.common import protocol as P
-from navctl.common.agent import Agent
-from navctl.common.bus import free_tcp_endpoint, open_session
-from navctl.common.config import preset
-from navctl.common.env import UAVNavEnv
-from navctl.common.rollout import run_episode
+from navctl.common.algorithm import checkpoint
+from navctl.common.algorithm.agent import Agent
+from navctl.common.algorithm.config import preset
+from navctl.common.algorithm.rollout import run_episode
+from navctl.common.sim.env import UAVNavEnv
 from navctl.common.threads import decide
+from navctl.common.wire import protocol as P
+from navctl.common.wire.bus import free_tcp_endpoint, open_session
 from navctl.learner.contract import Contract
 from navctl.learner.ingest import Ingest
 from navctl.learner.replay import Replay
 from navctl.learner.service import Learner, LearnerOptions
-from test_cli import NAVCTL
-from test_hostile import attack, memory_mb, unharmed
-from test_learning import TINY_NET
 
 TINY_SETS = ["--set", "height=16", "--set", "width=24", "--set", "batch_size=8", "--set", "net.filters=8",
              "--set", "net.lstm_hidden=16", "--set", "net.hidden=32", "--set", "net.master_hidden=32",
@@ -323,7 +323,7 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
 
 
 def checkpoint_config(weights: P.Weights):
-    from navctl.common.config import TrainConfig
+    from navctl.common.algorithm.config import TrainConfig
 
     return TrainConfig.from_dict(json.loads(weights.config))
 

@@ -8,12 +8,12 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import custom_scene
 from gymnasium.utils.env_checker import check_env
 
-from conftest import custom_scene
-from navctl.common.env import UAVNavEnv
-from navctl.common.scenes import SCENES, Box, Cylinder, build_scene, wall
-from navctl.common.world import Camera, World, zbuffer_to_depth
+from navctl.common.sim.env import UAVNavEnv
+from navctl.common.sim.scenes import SCENES, Box, Cylinder, build_scene, wall
+from navctl.common.sim.world import Camera, World, zbuffer_to_depth
 
 IDS = ["navctl/ObstacleCourse-v0", "navctl/Corridor-v0", "navctl/PowerPlant-v0"]
 SUBSTEP = 0.125  # m between collision samples at the default speed, dt and substeps

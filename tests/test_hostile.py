@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_learning import tiny
 
 from navctl.actors.actor import MAX_VERSION_RATE, VERSION_SLACK_S, VersionGate
-from navctl.common import protocol as P
+from navctl.common.wire import protocol as P
 from navctl.learner.core import MAX_BAD_STREAK, HTARADrQ, TrainingDiverged
-from test_learning import tiny
 
 
 def _filled(algo: HTARADrQ, reward: float, n: int = 16) -> None:
@@ -115,7 +115,6 @@ def attack(session, keys: P.Keys, status: P.LearnerStatus, victim: P.ActorStats,
     import dataclasses
 
     import msgpack
-
     from test_ingest import FakeActor
     from test_protocol import report
 
@@ -178,8 +177,8 @@ def unharmed(bus, procs, learner_pid: int, rss_before: float, trainers: tuple[st
     `query`: the session that may ask for weights (default the bus's)."""
     import json
 
-    from navctl.common.agent import Agent
-    from navctl.common.config import TrainConfig
+    from navctl.common.algorithm.agent import Agent
+    from navctl.common.algorithm.config import TrainConfig
 
     st = bus.wait(lambda: bus.status, procs=procs)
     updates, steps = st.updates, st.env_steps

@@ -6,13 +6,13 @@ import dataclasses
 
 import numpy as np
 import pytest
+from test_learning import TINY_NET
 
-from navctl.common import protocol as P
-from navctl.common.config import preset
+from navctl.common.algorithm.config import preset
+from navctl.common.wire import protocol as P
 from navctl.learner.contract import Contract
 from navctl.learner.ingest import AGE_OUT_S, ID_MEMORY, MAX_ACTORS, SEQ_WINDOW, Ingest, RateLimiter
 from navctl.learner.replay import Replay
-from test_learning import TINY_NET
 
 
 class FakeActor:

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from navctl.common.agent import Agent, to_u8
-from navctl.common.config import ALGOS, TABLE_III, Switches, TrainConfig, preset, switches_from
-from navctl.common.networks import Encoder, SubPolicy, Trunk
+from navctl.common.algorithm.agent import Agent, to_u8
+from navctl.common.algorithm.config import ALGOS, TABLE_III, Switches, TrainConfig, preset, switches_from
+from navctl.common.algorithm.networks import Encoder, SubPolicy, Trunk
 from navctl.learner.augment import random_shift
 from navctl.learner.core import HTARADrQ
 from navctl.learner.replay import Batch, Replay

@@ -9,9 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from navctl.common import checkpoint
-from navctl.common.agent import AgentPolicy
-from navctl.common.baselines import make_baseline, run_episodes
+from navctl.common.algorithm import checkpoint
+from navctl.common.algorithm.agent import AgentPolicy
+from navctl.common.evaluation import run_episodes
+from navctl.common.sim.baselines import make_baseline
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
 SHIPPED = sorted(p.name for p in MODELS.iterdir() if p.is_dir())
@@ -58,7 +59,63 @@ def test_loading_a_policy_leaves_the_process_on_one_torch_thread():
     import subprocess
     import sys
 
-    code = ("import torch; torch.set_num_threads(2); from navctl.common import checkpoint; "
+    code = ("import torch; torch.set_num_threads(2); from navctl.common.algorithm import checkpoint; "
             f"checkpoint.load_agent({str(MODELS / 'htaradrq-A-cpu')!r}); print(torch.get_num_threads())")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.split()[-1] == "1"
+
+
+def test_eval_shows_how_the_master_shares_the_flying_and_can_be_overruled():
+    """`navctl eval` of a hierarchical policy: each sub-policy's share of
+    the steps; `--sub-policy K` flies K alone (the master overruled), which
+    changes the flight; `--by-detour` splits the same episodes by the
+    shortest path's detour; a policy without a master refuses the overrule."""
+    from test_cli import navctl
+
+    model = str(MODELS / "htaradrq-B-cpu")
+    base = json.loads(navctl("eval", "-c", model, "--env", "B", "--episodes", "4", "--by-detour", "--json").stdout)
+    shares = base["sub_policy_share"]
+    assert len(shares) == 3 and abs(sum(shares) - 1) < 0.01 and sum(s > 0 for s in shares) >= 2, shares
+    assert sum(r["episodes"] for r in base["success_by_detour"]) == 4
+    assert all(r["detour"][0] >= 1.0 for r in base["success_by_detour"])
+    alone = [json.loads(navctl("eval", "-c", model, "--env", "B", "--episodes", "4", "--sub-policy", str(k),
+                               "--json").stdout) for k in range(3)]
+    for k, doc in enumerate(alone):
+        assert doc["sub_policy_share"] == [1.0 if j == k else 0.0 for j in range(3)] and doc["sub_policy_alone"] == k
+    assert any(doc["mean_return"] != base["mean_return"] for doc in alone)
+    bad = navctl("eval", "-c", model, "--env", "B", "--episodes", "1", "--sub-policy", "3", check=False)
+    assert bad.returncode == 2 and "sub-policies 0-2" in bad.stderr
+
+
+def test_an_installed_package_finds_its_models_without_a_path(tmp_path):
+    """`pip install .` (not editable) carries the shipped models as package
+    data: from a folder far from the checkout, `navctl models` lists them
+    and `navctl deploy fly --env A` flies scene A's with no --checkpoint."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    repo = MODELS.parent
+    src, site = tmp_path / "src", tmp_path / "site"
+    shutil.copytree(repo, src, ignore=shutil.ignore_patterns(".git", ".venv", "runs", "build", "*.egg-info",
+                                                              "__pycache__", "tests", "docs"))
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+                    "--target", str(site), str(src)], check=True, capture_output=True, timeout=300)
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    env.pop("NAVCTL_MODELS", None)
+
+    def navctl(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "navctl.cli", *args], capture_output=True, text=True,
+                              cwd=tmp_path, env=env, timeout=300)
+
+    listed = json.loads(navctl("models", "--json").stdout)
+    assert {m["name"] for m in listed["models"]} >= {"htaradrq-A-cpu", "htaradrq-B-cpu", "htaradrq-C-cpu"}
+    assert all(m["path"].startswith(str(site)) for m in listed["models"]), listed
+    b = next(m for m in listed["models"] if m["name"] == "htaradrq-B-cpu")
+    assert b["env"] == "B" and b["success_rate"] == json.loads((MODELS / "htaradrq-B-cpu" / "EVAL.json").read_text())[
+        "success_rate"]
+    fly = navctl("deploy", "fly", "--env", "A", "--seed", "0", "--json")
+    assert fly.returncode == 0, fly.stdout[-2000:] + fly.stderr[-2000:]
+    report = json.loads(fly.stdout)
+    assert report["outcome"] == "arrival" and report["checkpoint"].startswith(str(site))

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from safetensors.torch import save
 
-from navctl.common import protocol as P
-from navctl.common.config import preset
-from navctl.common.networks import SubPolicy
+from navctl.common.algorithm.config import preset
+from navctl.common.algorithm.networks import SubPolicy
+from navctl.common.wire import protocol as P
 
 
 def experience(n=6, m=5, k=1, h=36, w=64, seed=0) -> P.Experience:

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 import zenoh
-
-from navctl.common import protocol as P
-from navctl.common.bus import free_tcp_endpoint, open_session, secure_config
 from test_cli import NAVCTL
+
+from navctl.common.wire import protocol as P
+from navctl.common.wire.bus import free_tcp_endpoint, open_session, secure_config
 
 USERS = {"learner": "l-secret", "actor": "a-secret", "pilot": "p-secret", "ground": "g-secret",
          "vehicle": "v-secret"}
@@ -344,7 +344,7 @@ def test_the_bus_rule_itself():
     """Loopback needs nothing; beyond it, a user/password or mTLS config (or
     `insecure`) does; a peer told nothing to listen on listens on loopback
     only, not on every interface as Zenoh would."""
-    from navctl.common.bus import Exposed, session_config
+    from navctl.common.wire.bus import Exposed, session_config
 
     cfg = session_config("peer", connect=["tcp/127.0.0.1:7447"])
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]

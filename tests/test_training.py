@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-from navctl.common import checkpoint, runfolder
-from navctl.common.config import preset
-from navctl.learner.core import HTARADrQ
-from navctl.learner.serial import evaluate, train_serial
 from test_cli import NAVCTL
 from test_learning import TINY_NET
+
+from navctl.common import runfolder
+from navctl.common.algorithm import checkpoint
+from navctl.common.algorithm.config import preset
+from navctl.learner.core import HTARADrQ
+from navctl.learner.serial import evaluate, train_serial
 
 
 def quick(algo="htaradrq", **kw):
@@ -150,7 +151,7 @@ SHIPPED_A = Path(__file__).resolve().parent.parent / "models" / "htaradrq-A-cpu"
     (lambda c: c.pop("net"), None),   # a missing part is its default: loads (and the net then does not fit)
 ])
 def test_a_checkpoint_whose_config_does_not_fit_is_refused_by_name(tmp_path, damage, match):
-    """The shipped A policy (whose state.json, from before 2026-12-16, holds
+    """The shipped A policy (whose state.json, written by an older navctl, holds
     the retired `log_every`: it loads) with its config damaged one way."""
     state = checkpoint.resolve(SHIPPED_A) / "state.json"
     assert "log_every" in json.loads(state.read_text())["config"]
@@ -216,7 +217,7 @@ def test_learns_to_reach_the_goal_without_obstacles(tmp_path, algo, steps):
                  eval_every=10 ** 9, checkpoint_every=10 ** 9, lr_sub=1e-3, lr_master=1e-3,
                  eps_decay_steps=1000, net={**TINY_NET, "hidden": 64, "master_hidden": 64})
     algo_state = train_serial(cfg, "open", tmp_path / algo, seed=0, log=quiet)
-    from navctl.common.env import UAVNavEnv
+    from navctl.common.sim.env import UAVNavEnv
 
     env = UAVNavEnv("open", height=16, width=24)
     result = evaluate(algo_state, env, 20)

@@ -1,6 +1,6 @@
 """The optimised sub-policy update against the plain one of tests/reference.py:
 from the same weights, batches and random streams, several updates leave the
-same parameters (README, "Learner speed": every speed-up kept is exact)."""
+same parameters (docs/performance.md, "Learner speed": every speed-up kept is exact)."""
 
 from __future__ import annotations
 

@@ -1,0 +1,150 @@
+"""Evaluation: the episode loop every evaluation uses (`navctl eval`, the
+baselines, the evaluation actors, the serial loop, the experiment's tests)
+and its result, the outcome rates of Fig. 6 and Table II."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from navctl.common.sim.env import OUTCOMES, UAVNavEnv
+
+
+LAST_STEPS = 5   # the steps before a crash whose sub-policies are counted apart
+
+
+class Policy(Protocol):
+    """What the episode loop drives: `reset` at each episode start (policies
+    with a frame window clear it), `act` once per step. A hierarchical one
+    also says how many sub-policies it has (`sub_policies`) and which one
+    chose the last action (`sub_policy`), so the result shows how the master
+    shares the flying."""
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
+
+
+@dataclass
+class EvalResult:
+    """Outcome rates of a set of episodes (paper Fig. 6 and Table II)."""
+
+    episodes: int
+    success_rate: float
+    collision_rate: float
+    timeout_rate: float
+    mean_collision_steps: float | None  # average flight steps of episodes that crashed
+    mean_return: float
+    mean_steps: float
+    outcomes: list[str] = field(repr=False)
+    # per crash, degrees from the heading to the obstacle touched (+ = left), and how many of
+    # those lay outside the camera's horizontal view: a crash the policy could not see coming
+    crash_bearings_deg: list[float] = field(default_factory=list, repr=False)
+    crashes_out_of_view: int = 0
+    # a hierarchical policy's share of the steps flown by each sub-policy, over all
+    # episodes and over the last LAST_STEPS steps of the crashed ones (None without one)
+    sub_policy_share: list[float] | None = None
+    sub_policy_share_before_crash: list[float] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+EVAL_SEED = 10_000_000  # evaluation episodes never share seeds with training episodes
+
+
+def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -> EvalResult:
+    """Run `episodes` episodes; episode k is reset with seed `seed + k`, so two
+    policies evaluated with the same seed meet the same starts and goals."""
+    if episodes < 1:
+        raise ValueError("episodes must be at least 1")
+    outcomes, returns, steps, bearings = [], [], [], []
+    flown: dict[int, int] = {}
+    before_crash: dict[int, int] = {}
+    n_sub = getattr(policy, "sub_policies", 0)
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        policy.reset()
+        total, done, info, subs = 0.0, False, {}, []
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(policy.act(obs))
+            if (sub := getattr(policy, "sub_policy", None)) is not None:
+                subs.append(sub)
+            total += reward
+            done = terminated or truncated
+        for sub in subs:
+            flown[sub] = flown.get(sub, 0) + 1
+        if info["outcome"] == "crash":
+            for sub in subs[-LAST_STEPS:]:
+                before_crash[sub] = before_crash.get(sub, 0) + 1
+        outcomes.append(info["outcome"])
+        if info.get("obstacle_bearing") is not None:
+            bearings.append(round(math.degrees(info["obstacle_bearing"]), 1))
+        returns.append(total)
+        steps.append(info["step"])
+    crash_steps = [s for o, s in zip(outcomes, steps) if o == "crash"]
+    rate = {o: outcomes.count(o) / episodes for o in OUTCOMES}
+    return EvalResult(episodes=episodes, success_rate=rate["arrival"], collision_rate=rate["crash"],
+                      timeout_rate=rate["timeout"],
+                      mean_collision_steps=float(np.mean(crash_steps)) if crash_steps else None,
+                      mean_return=float(np.mean(returns)), mean_steps=float(np.mean(steps)),
+                      outcomes=outcomes, crash_bearings_deg=bearings,
+                      crashes_out_of_view=sum(abs(b) > env.cfg.hfov_deg / 2 for b in bearings),
+                      sub_policy_share=_shares(flown, n_sub), sub_policy_share_before_crash=_shares(before_crash, n_sub))
+
+
+def _shares(counts: dict[int, int], n: int) -> list[float] | None:
+    if not counts:
+        return None
+    total = sum(counts.values())
+    return [round(counts.get(k, 0) / total, 3) for k in range(max(n, max(counts) + 1))]
+
+
+DETOUR_BINS = ((1.0, 1.1), (1.1, 1.3), (1.3, 1.6), (1.6, math.inf))
+
+
+def success_by_detour(env: UAVNavEnv, outcomes: list[str], seed: int = 0) -> list[dict[str, Any]]:
+    """Success split by how far each episode's shortest free path (the
+    planner's) detours from the straight line (path length / distance), for
+    the `outcomes` of episodes seeded `seed`, `seed + 1`, ...: does a policy
+    fail where the way to the goal bends?"""
+    from navctl.common.sim.baselines import PlannerPolicy
+
+    planner, detours = PlannerPolicy(env), []
+    for k in range(len(outcomes)):
+        env.reset(seed=seed + k)
+        path = planner.plan((env.x, env.y), env.goal)
+        detours.append(float(np.sum(np.hypot(*np.diff(path, axis=0).T))) / math.dist((env.x, env.y), env.goal))
+    rows = []
+    for lo, hi in DETOUR_BINS:
+        idx = [k for k, d in enumerate(detours) if lo <= d < hi]
+        if idx:
+            rows.append({"detour": [lo, hi if math.isfinite(hi) else None], "episodes": len(idx),
+                         "success_rate": sum(outcomes[k] == "arrival" for k in idx) / len(idx)})
+    return rows
+
+
+def summary(doc: dict[str, Any]) -> list[str]:
+    """The lines a person reads of one evaluation result (a `navctl eval` or
+    `env rollout` document)."""
+    crash = doc["mean_collision_steps"]
+    name = doc.get("algo") or doc.get("policy")
+    lines = [f"{doc['env']} {name}: {doc['episodes']} episodes  success {doc['success_rate']:.0%}  "
+             f"collision {doc['collision_rate']:.0%}  timeout {doc['timeout_rate']:.0%}  "
+             f"mean return {doc['mean_return']:+.2f}  mean steps {doc['mean_steps']:.1f}  "
+             f"steps to crash {'-' if crash is None else f'{crash:.1f}'}"
+             + (f"  crashes out of the camera's view {doc['crashes_out_of_view']}"
+                if doc.get("crash_bearings_deg") else "")]
+    if doc.get("sub_policy_share"):
+        lines.append(f"  steps flown by sub-policy {doc['sub_policy_share']}; in the last {LAST_STEPS} steps of "
+                     f"crashes {doc['sub_policy_share_before_crash'] or '-'}"
+                     + (f" (master overruled: sub-policy {doc['sub_policy_alone']} alone)"
+                        if doc.get("sub_policy_alone") is not None else ""))
+    for row in doc.get("success_by_detour", []):
+        hi = row["detour"][1]
+        lines.append(f"  detour {row['detour'][0]:g}-{'' if hi is None else f'{hi:g}'}: {row['episodes']} "
+                     f"episodes, success {row['success_rate']:.0%}")
+    return lines
