@@ -1,7 +1,7 @@
 # The two set-up commands of the README. Each creates (or reuses) the virtual
 # environment in .venv, reinstalling it when pyproject.toml changes.
 #   make run   - the main job on its embedded default: HTARADrQ on scene A,
-#                cpu preset, fast variant at a replay ratio of 0.25 (README,
+#                cpu preset, fast variant at a replay ratio of 0.25 (docs/performance.md,
 #                "Learner speed": the fastest measured way to a good policy on
 #                a 2-core machine; VARIANT=paper REPLAY_RATIO=1 for the
 #                paper's schedule), a local learner and 2 actor processes on

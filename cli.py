@@ -36,26 +36,19 @@ for group, name in ((env_app, "env"), (learner_app, "learner"), (bench_app, "ben
                     (deploy.deploy_app, "deploy"), (experiment_app, "experiment")):
     app.add_typer(group, name=name)
 
-env_app.command("list")(sim.env_list)
-env_app.command("show")(sim.env_show)
-env_app.command("rollout")(sim.env_rollout)
-app.command()(sim.demo)
-learner_app.command("up")(learner.learner_up)
-app.command("actors")(actors.actors_cmd)
-app.command("eval")(learner.eval_cmd)
-app.command()(deploy.export)
-app.command("models")(deploy.models_cmd)
-plot_app.command("curves")(learner.plot_curves)
-plot_app.command("bars")(learner.plot_bars)
-plot_app.command("attention")(learner.plot_attention)
-app.command()(wire.router)
-app.command("zenoh-config")(wire.zenoh_config_cmd)
-app.command()(wire.status)
-bench_app.command("env")(sim.bench_env)
-bench_app.command("learner")(learner.bench_learner)
-bench_app.command("time-to-success")(learner.bench_time_to_success)
-bench_app.command("gpu")(learner.bench_gpu)
-bench_app.command("deploy")(deploy.bench_deploy)
+# the table of contents: (group, command name, face)
+FACES = [
+    (env_app, "list", sim.env_list), (env_app, "show", sim.env_show), (env_app, "rollout", sim.env_rollout),
+    (app, "demo", sim.demo), (learner_app, "up", learner.learner_up), (app, "actors", actors.actors_cmd),
+    (app, "eval", learner.eval_cmd), (app, "export", deploy.export), (app, "models", deploy.models_cmd),
+    (plot_app, "curves", learner.plot_curves), (plot_app, "bars", learner.plot_bars),
+    (plot_app, "attention", learner.plot_attention), (app, "router", wire.router),
+    (app, "zenoh-config", wire.zenoh_config_cmd), (app, "status", wire.status), (bench_app, "env", sim.bench_env),
+    (bench_app, "learner", learner.bench_learner), (bench_app, "time-to-success", learner.bench_time_to_success),
+    (bench_app, "gpu", learner.bench_gpu), (bench_app, "deploy", deploy.bench_deploy),
+]
+for group, name, face in FACES:
+    group.command(name)(face)
 
 
 def train(algo: str = AlgoOpt,
@@ -289,13 +282,11 @@ def experiment_report(root: Path = ExpRootOpt, budget: int = BudgetOpt,
     typer.echo(f"wrote {r['report']} ({len(r['missing'])} run(s) not finished at this budget)")
 
 
-app.command()(train)
-bench_app.command("transport")(bench_transport)
-bench_app.command("system")(bench_system)
-experiment_app.command("plan")(experiment_plan)
-experiment_app.command("run")(experiment_run)
-experiment_app.command("ship")(experiment_ship)
-experiment_app.command("report")(experiment_report)
+for group, name, face in [(app, "train", train), (bench_app, "transport", bench_transport),
+                          (bench_app, "system", bench_system), (experiment_app, "plan", experiment_plan),
+                          (experiment_app, "run", experiment_run), (experiment_app, "ship", experiment_ship),
+                          (experiment_app, "report", experiment_report)]:
+    group.command(name)(face)
 
 
 def main() -> None:
