@@ -58,7 +58,7 @@ def _experience_stream(height: int, width: int, messages: int) -> list[bytes]:
 def _publisher(endpoint: str, run: str, height: int, width: int, messages: int, ready) -> None:
     payloads = _experience_stream(height, width, messages)
     session = open_session("peer", connect=[endpoint])
-    pub = session.declare_publisher(P.Keys(run).experience("bench-0"), **P.zenoh_qos("experience"))
+    pub = P.publisher(session, P.Keys(run).experience("bench-0"))
     ready.wait()
     for p in payloads:
         pub.put(p)
@@ -130,7 +130,7 @@ def broadcast(preset_name: str, actors: int, repeats: int = 10) -> dict[str, Any
     blob = Agent.fresh(cfg).weights_blob()
     endpoint, run = free_tcp_endpoint(), f"bench-bcast-{actors}"
     session = open_session("peer", listen=[endpoint])
-    pub = session.declare_publisher(P.Keys(run).weights, **P.zenoh_qos("weights"))
+    pub = P.publisher(session, P.Keys(run).weights)
     ctx = mp.get_context("spawn")
     ready, times = ctx.Queue(), ctx.Queue()
     procs = [ctx.Process(target=_receiver, args=(endpoint, run, cfg.to_json(), ready, times), daemon=True)

@@ -37,6 +37,7 @@ from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from navctl.common import runfolder
 from navctl.common.algorithm import config
 from navctl.common.files import write_atomic
 
@@ -107,11 +108,6 @@ def test_file(run: Path, scene: str, layout: int) -> Path:
     return run / (f"test-{scene}.json" if layout == 0 else f"test-{scene}-layout{layout}.json")
 
 
-def _latest(folder: Path) -> str:
-    latest = folder / "checkpoints" / "latest"
-    return latest.read_text().strip() if latest.is_file() else ""
-
-
 def _tested(folder: Path, scene: str, layout: int) -> bool:
     """A final test exists and is of the newest checkpoint (a larger budget
     makes the old tests stale); a baseline's has no checkpoint. A file that
@@ -120,15 +116,14 @@ def _tested(folder: Path, scene: str, layout: int) -> bool:
         doc = json.loads(test_file(folder, scene, layout).read_text())
     except (OSError, ValueError):   # absent, unreadable, not JSON
         return False
-    return isinstance(doc, dict) and Path(doc.get("checkpoint", "")).name == _latest(folder)
+    latest = runfolder.latest_checkpoint(folder)
+    return isinstance(doc, dict) and Path(doc.get("checkpoint", "")).name == (latest.name if latest else "")
 
 
 def progress(root: Path, spec: RunSpec) -> dict:
     """Env steps trained (from the newest checkpoint) and the current tests."""
     folder = root / spec.name
-    steps = 0
-    if _latest(folder):
-        steps = int(json.loads((folder / "checkpoints" / _latest(folder) / "state.json").read_text())["step"])
+    steps = runfolder.trained_steps(folder)
     done = [f"{s}{'' if k == 0 else f'/L{k}'}" for s, k in spec.tests if _tested(folder, s, k)]
     return {**asdict(spec), "steps": steps, "tests_done": done, "complete": len(done) == len(spec.tests)}
 
@@ -275,13 +270,13 @@ def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = 
     spec = next((r for r in protocol() if r.name == name), None)
     if spec is None or not spec.trains or "," in spec.env:
         raise ValueError(f"{name!r} is not a single-scene training run of the protocol")
-    cks = sorted((root / name / "checkpoints").glob("step_*"))[-candidates:]
+    cks = runfolder.checkpoints(root / name)[-candidates:]
     if not cks:
         raise ValueError(f"{root / name} has no checkpoints")
     if out.exists() and any(out.iterdir()):
         if not (out / "EVAL.json").is_file():
             raise ValueError(f"{out} holds something other than a shipped model: choose another --out")
-        shutil.rmtree(out / "checkpoints", ignore_errors=True)  # replacing a shipped model
+        shutil.rmtree(out / runfolder.CHECKPOINTS, ignore_errors=True)  # replacing a shipped model
     cfg = checkpoint.config_of(cks[-1])
     env = UAVNavEnv(spec.env, height=cfg.height, width=cfg.width)
 

@@ -147,10 +147,10 @@ class Link:
         """A (re)started learner is awaited: its weights go whatever their version."""
         return self.gate.relearn
 
-    def _decode(self, sample, kind: str):
+    def _decode(self, sample, topic: P.Topic):
         """The message, if it decodes and its learner and version pass the gate."""
         try:
-            msg = P.decode(sample.payload.to_bytes(), kind)
+            msg = P.decode_sample(sample, topic)
             with self.lock:
                 self.gate.check(msg.learner, msg.version)
             return msg
@@ -159,7 +159,7 @@ class Link:
             return None
 
     def _on_weights(self, sample) -> None:
-        msg = self._decode(sample, "weights")
+        msg = self._decode(sample, self.keys.weights)
         if msg is None:
             return
         with self.lock:
@@ -169,7 +169,7 @@ class Link:
                 self.weights = msg
 
     def _on_status(self, sample) -> None:
-        msg = self._decode(sample, "learner_status")
+        msg = self._decode(sample, self.keys.learner_status)
         if msg is None:
             return
         with self.lock:
@@ -224,9 +224,9 @@ class Actor:
         self.incarnation = uuid.uuid4().hex[:12]
         self.link = Link(session, self.keys, log)
         self.token = session.liveliness().declare_token(self.keys.alive_actor(spec.actor))
-        self.stats_pub = session.declare_publisher(self.keys.stats(spec.actor), **P.zenoh_qos("stats"))
-        self.exp_pub = session.declare_publisher(self.keys.experience(spec.actor), **P.zenoh_qos("experience"))
-        self.eval_pub = session.declare_publisher(self.keys.eval_reports, **P.zenoh_qos("eval"))
+        self.stats_pub = P.publisher(session, self.keys.stats(spec.actor))
+        self.exp_pub = P.publisher(session, self.keys.experience(spec.actor))
+        self.eval_pub = P.publisher(session, self.keys.eval_reports)
         self.rng = np.random.default_rng(spec.seed)
         self.cfg: TrainConfig | None = None
         self.config_json = ""

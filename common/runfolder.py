@@ -113,3 +113,21 @@ def scenes_and_seed(out: Path, resume: bool, env: str | None, seed: int | None) 
 def bus_name(out: Path) -> str:
     """A run name for the bus from its folder's name (letters, digits, _ and -)."""
     return re.sub(r"[^A-Za-z0-9_-]", "-", Path(out).resolve().name)[:64] or "run"
+
+
+def latest_checkpoint(out: Path) -> Path | None:
+    """The run's newest complete checkpoint folder (as `latest` names it), or None."""
+    latest = Path(out) / CHECKPOINTS / "latest"
+    return latest.parent / latest.read_text().strip() if latest.is_file() else None
+
+
+def checkpoints(out: Path) -> list[Path]:
+    """The run's checkpoint folders, oldest first."""
+    return sorted((Path(out) / CHECKPOINTS).glob("step_*"))
+
+
+def trained_steps(out: Path) -> int:
+    """Env steps of the newest checkpoint (0 for none), without loading it."""
+    ck = latest_checkpoint(out)
+    return int(json.loads((ck / "state.json").read_text())["step"]) if ck is not None else 0
+

@@ -123,7 +123,7 @@ def latency(policy: Path, runtime: str, height: int, width: int, samples: int) -
             decided[c.obs_seq] = (time.time(), c.yaw_rate_deg)
 
     sub = session.declare_subscriber(P.VehicleKeys(VEHICLE).command, on_command)
-    pub = session.declare_publisher(P.VehicleKeys(VEHICLE).obs, **P.zenoh_qos("observation"))
+    pub = P.publisher(session, P.VehicleKeys(VEHICLE).obs)
     rng = np.random.default_rng(1)
     sent: dict[int, float] = {}
     try:

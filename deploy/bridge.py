@@ -109,8 +109,7 @@ class Bridge:
         self.position = self.velocity = self.attitude = None
         self.home: np.ndarray | None = None
         self.mode, self.armed, self.battery = "unknown", False, -1.0
-        self._pubs = {k: session.declare_publisher(key, **P.zenoh_qos(k))
-                      for k, key in (("telemetry", self.keys.telemetry), ("bridge_state", self.keys.bridge))}
+        self._pubs = {t.kind: P.publisher(session, t) for t in (self.keys.telemetry, self.keys.bridge)}
         self._subs = [session.declare_subscriber(self.keys.command, lambda s: self._enqueue("command", s)),
                       session.declare_subscriber(self.keys.control, lambda s: self._enqueue("control", s))]
 

@@ -23,17 +23,16 @@ class Ground:
         self.events: list[str] = []
         self.modes: list[str] = []
         self.changed = threading.Condition()
-        self._pubs = {k: session.declare_publisher(key, **P.zenoh_qos(k))
-                      for k, key in (("control", self.keys.control), ("goal", self.keys.goal))}
-        self._subs = [session.declare_subscriber(self.keys.telemetry, lambda s: self._on(s, "telemetry")),
-                      session.declare_subscriber(self.keys.bridge, lambda s: self._on(s, "bridge_state")),
-                      session.declare_subscriber(self.keys.command, lambda s: self._on(s, "command"))]
+        self._pubs = {t.kind: P.publisher(session, t) for t in (self.keys.control, self.keys.goal)}
+        self._subs = [session.declare_subscriber(t, lambda s, t=t: self._on(s, t))
+                      for t in (self.keys.telemetry, self.keys.bridge, self.keys.command)]
 
-    def _on(self, sample, kind: str) -> None:
+    def _on(self, sample, topic: P.Topic) -> None:
         try:
-            msg = P.decode(sample.payload.to_bytes(), kind)
+            msg = P.decode_sample(sample, topic)
         except P.ProtocolError:
             return
+        kind = topic.kind
         with self.changed:
             if kind == "telemetry":
                 self.telemetry = msg

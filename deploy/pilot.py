@@ -185,14 +185,14 @@ class Pilot:
         self.sent = 0
         self._last_sent = -math.inf
         self.incarnation = f"p{time.time_ns() % 10 ** 12:x}"
-        self._pub = session.declare_publisher(self.keys.command, **P.zenoh_qos("command"))
+        self._pub = P.publisher(session, self.keys.command)
         self._subs = [session.declare_subscriber(self.keys.obs, self._on_obs),
                       session.declare_subscriber(self.keys.goal, self._on_goal)]
 
     # callbacks: decode, check, hand over
     def _on_obs(self, sample) -> None:
         try:
-            obs = P.decode(sample.payload.to_bytes(), "observation")
+            obs = P.decode_sample(sample, self.keys.obs)
             if obs.vehicle != self.vehicle:
                 raise P.ProtocolError(f"observation of vehicle {obs.vehicle!r}")
             # ordered by stamp, not seq: a restarted sensor counts from 0 again
@@ -210,7 +210,7 @@ class Pilot:
 
     def _on_goal(self, sample) -> None:
         try:
-            g = P.decode(sample.payload.to_bytes(), "goal")
+            g = P.decode_sample(sample, self.keys.goal)
             if g.vehicle != self.vehicle or g.seq <= self.goal_seq:
                 raise P.ProtocolError(f"goal {g.seq} of {g.vehicle!r} is not a new goal for {self.vehicle!r}")
             # the seq is the sender's clock (ns): a far-future one would make every later goal "old"

@@ -50,11 +50,12 @@ class BusInput:
         self.latest: P.Command | None = None
         self.received = -math.inf
         self.rejections = P.Rejections(lambda m: log(f"sim-vehicle: {m}"))
-        self._sub = session.declare_subscriber(P.VehicleKeys(vehicle).command, self._on_command)
+        self.topic = P.VehicleKeys(vehicle).command
+        self._sub = session.declare_subscriber(self.topic, self._on_command)
 
     def _on_command(self, sample) -> None:
         try:
-            c = P.decode(sample.payload.to_bytes(), "command")
+            c = P.decode_sample(sample, self.topic)
             last = self.latest
             if c.vehicle != self.vehicle or (last and last.pilot == c.pilot and c.seq <= last.seq):
                 raise P.ProtocolError(f"command {c.seq} of {c.vehicle!r} out of order or not ours")
@@ -186,7 +187,7 @@ class SimVehicle:
         self.outcome = "running"
         self.path_m = 0.0
         self.keys = P.VehicleKeys(vehicle)
-        self._pub = session.declare_publisher(self.keys.obs, **P.zenoh_qos("observation"))
+        self._pub = P.publisher(session, self.keys.obs)
 
     def velocity(self) -> np.ndarray:
         return np.array([self.speed * math.cos(self.yaw), self.speed * math.sin(self.yaw), 0.0])

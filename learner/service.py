@@ -159,7 +159,7 @@ class Learner:
 
     def _on_stats(self, sample) -> None:
         try:
-            msg = P.decode(sample.payload.to_bytes(), "stats")
+            msg = P.decode_sample(sample, self.keys.stats_all)
         except P.ProtocolError as e:
             self.rejections.add(e)
             return
@@ -171,7 +171,7 @@ class Learner:
 
     def _on_eval(self, sample) -> None:
         try:
-            r = P.decode(sample.payload.to_bytes(), "eval")
+            r = P.decode_sample(sample, self.keys.eval_reports)
             sender = self.actor_stats.get(r.actor)
             if sender is None or sender.role != "eval" or sender.env != r.env:
                 raise P.ProtocolError(f"eval: {r.actor} has not said it evaluates {r.env}", reason="eval")
@@ -339,8 +339,8 @@ class Learner:
         session = open_session("peer", opts.listen, opts.connect, opts.zenoh_config, insecure=opts.insecure,
                                exposes=LEARNER_EXPOSES)
         metrics = Metrics(opts.out, total=self.cfg.total_steps, log=self.log)
-        self.weights_pub = session.declare_publisher(self.keys.weights, **P.zenoh_qos("weights"))
-        status_pub = session.declare_publisher(self.keys.learner_status, **P.zenoh_qos("learner_status"))
+        self.weights_pub = P.publisher(session, self.keys.weights)
+        status_pub = P.publisher(session, self.keys.learner_status)
         decls = [session.declare_subscriber(self.keys.experience_all, self._on_experience),
                  session.declare_subscriber(self.keys.stats_all, self._on_stats),
                  session.declare_subscriber(self.keys.eval_reports, self._on_eval),

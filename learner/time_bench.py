@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from navctl.common import runfolder
+
 
 def _records(metrics: Path, offset: int) -> tuple[list[dict[str, Any]], int]:
     """Complete eval and train records appended to `metrics` after byte `offset`."""
@@ -60,7 +62,7 @@ def time_to_success(out: Path, env: str = "A", target: float | None = 0.9, minut
         try:
             while child.poll() is None and time.time() - t0 < minutes * 60 and reached is None:
                 time.sleep(2.0)
-                records, offset = _records(out / "run" / "metrics.jsonl", offset)
+                records, offset = _records(out / "run" / runfolder.METRICS, offset)
                 for r in records:
                     if r["kind"] == "train":
                         rates = {k: r.get(k) for k in ("env_steps_per_s", "updates_per_s", "actors", "step")}

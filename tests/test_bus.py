@@ -48,7 +48,7 @@ def test_experience_crosses_processes_and_bad_payloads_are_rejected():
     session = open_session(connect=[endpoint])
     keys = P.Keys("t1")
     token = session.liveliness().declare_token(keys.alive_actor("actor-7"))
-    pub = session.declare_publisher(keys.experience("actor-7"), **P.zenoh_qos("experience"))
+    pub = P.publisher(session, keys.experience("actor-7"))
     time.sleep(0.5)  # let the sessions meet
     sums = []
     for seq in range(20):

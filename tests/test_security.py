@@ -66,9 +66,9 @@ def test_acl_lets_each_role_do_its_part_only(tmp_path, router):
     vehicle = client(tmp_path, router, "pilot", USERS["pilot"])
     # publishers declared (with navctl's QoS) before anyone subscribes, as
     # processes do in any order: they must still hear of the subscribers
-    exp_pub = actor.declare_publisher(keys.experience("a-0"), **P.zenoh_qos("experience"))
-    forged_pub = actor.declare_publisher(keys.weights)
-    weights_pub = learner.declare_publisher(keys.weights, **P.zenoh_qos("weights"))
+    exp_pub = P.publisher(actor, keys.experience("a-0"))
+    forged_pub = P.publisher(actor, keys.weights)
+    weights_pub = learner.declare_publisher(keys.weights)
     time.sleep(0.5)
     learner_exp, learner_weights = collect(learner, keys.experience_all), collect(learner, keys.weights)
     actor_weights = collect(other_actor, keys.weights)

@@ -87,7 +87,32 @@ def check_scene(kind: str, scene: str) -> str:
 
 
 # ---------------------------------------------------------------------------
-# key expressions
+# key expressions: each a Topic, which knows its message kind (the schema
+# that decodes it, the QoS it is published with)
+
+
+class Topic(str):
+    """A key expression that knows what flows on it: `kind` names the message
+    (MESSAGES, for `decode`) and its QoS (QOS, for `publisher`), so a caller
+    holds one object per topic, not a key, a schema and a QoS to keep in step.
+    It is a str, so Zenoh takes it wherever a key goes."""
+
+    kind: str
+
+    def __new__(cls, key: str, kind: str) -> "Topic":
+        t = super().__new__(cls, key)
+        t.kind = kind
+        return t
+
+
+def publisher(session, topic: Topic):
+    """A Zenoh publisher on `topic` with its message kind's QoS."""
+    return session.declare_publisher(topic, **zenoh_qos(topic.kind))
+
+
+def decode_sample(sample, topic: Topic) -> Any:
+    """A received sample as a checked message of its topic's kind, or ProtocolError."""
+    return decode(sample.payload.to_bytes(), topic.kind)
 
 
 class Keys:
@@ -97,31 +122,31 @@ class Keys:
         self.run = check_name("run", run)
         self.base = f"{ROOT}/{run}"
 
-    def experience(self, actor: str) -> str:
-        return f"{self.base}/experience/{check_name('actor', actor)}"
+    def experience(self, actor: str) -> Topic:
+        return Topic(f"{self.base}/experience/{check_name('actor', actor)}", "experience")
 
     @property
-    def experience_all(self) -> str:
-        return f"{self.base}/experience/*"
+    def experience_all(self) -> Topic:
+        return Topic(f"{self.base}/experience/*", "experience")
 
     @property
-    def weights(self) -> str:
-        return f"{self.base}/weights"
+    def weights(self) -> Topic:
+        return Topic(f"{self.base}/weights", "weights")
 
-    def stats(self, actor: str) -> str:
-        return f"{self.base}/stats/{check_name('actor', actor)}"
-
-    @property
-    def stats_all(self) -> str:
-        return f"{self.base}/stats/*"
+    def stats(self, actor: str) -> Topic:
+        return Topic(f"{self.base}/stats/{check_name('actor', actor)}", "stats")
 
     @property
-    def learner_status(self) -> str:
-        return f"{self.base}/learner/status"
+    def stats_all(self) -> Topic:
+        return Topic(f"{self.base}/stats/*", "stats")
 
     @property
-    def eval_reports(self) -> str:
-        return f"{self.base}/eval"
+    def learner_status(self) -> Topic:
+        return Topic(f"{self.base}/learner/status", "learner_status")
+
+    @property
+    def eval_reports(self) -> Topic:
+        return Topic(f"{self.base}/eval", "eval")
 
     @property
     def alive_learner(self) -> str:
@@ -158,33 +183,32 @@ class VehicleKeys:
         self.base = f"{VEHICLE_ROOT}/{vehicle}"
 
     @property
-    def obs(self) -> str:
-        return f"{self.base}/obs"
+    def obs(self) -> Topic:
+        return Topic(f"{self.base}/obs", "observation")
 
     @property
-    def command(self) -> str:
-        return f"{self.base}/cmd"
+    def command(self) -> Topic:
+        return Topic(f"{self.base}/cmd", "command")
 
     @property
-    def control(self) -> str:
-        return f"{self.base}/control"
+    def control(self) -> Topic:
+        return Topic(f"{self.base}/control", "control")
 
     @property
-    def goal(self) -> str:
-        return f"{self.base}/goal"
+    def goal(self) -> Topic:
+        return Topic(f"{self.base}/goal", "goal")
 
     @property
-    def telemetry(self) -> str:
-        return f"{self.base}/telemetry"
+    def telemetry(self) -> Topic:
+        return Topic(f"{self.base}/telemetry", "telemetry")
 
     @property
-    def bridge(self) -> str:
-        return f"{self.base}/bridge"
+    def bridge(self) -> Topic:
+        return Topic(f"{self.base}/bridge", "bridge_state")
 
-    def all(self) -> dict[str, str]:
-        """Message kind -> key, for the flight recorder."""
-        return {"observation": self.obs, "command": self.command, "control": self.control, "goal": self.goal,
-                "telemetry": self.telemetry, "bridge_state": self.bridge}
+    def all(self) -> dict[str, Topic]:
+        """Message kind -> topic, for the flight recorder."""
+        return {t.kind: t for t in (self.obs, self.command, self.control, self.goal, self.telemetry, self.bridge)}
 
 
 # ---------------------------------------------------------------------------

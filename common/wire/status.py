@@ -18,17 +18,17 @@ def gather(session, run: str, wait: float) -> dict[str, Any]:
     learner: dict = {}
     stats: dict[str, P.ActorStats] = {}
 
-    def keep(kind: str, into: dict):
+    def keep(topic: P.Topic, into: dict):
         def callback(sample) -> None:
             try:
-                msg = P.decode(sample.payload.to_bytes(), kind)
+                msg = P.decode_sample(sample, topic)
             except P.ProtocolError:
                 return
             into[getattr(msg, "actor", "learner")] = msg
         return callback
 
-    subs = [session.declare_subscriber(keys.learner_status, keep("learner_status", learner)),
-            session.declare_subscriber(keys.stats_all, keep("stats", stats))]
+    subs = [session.declare_subscriber(t, keep(t, into)) for t, into in ((keys.learner_status, learner),
+                                                                         (keys.stats_all, stats))]
     time.sleep(wait)
     alive = {P.actor_of(r.ok.key_expr) for r in session.liveliness().get(keys.alive_actors, timeout=2.0)
              if r.ok is not None}
