@@ -115,34 +115,34 @@ VariantOpt = typer.Option("paper", "--variant", help="paper (the paper's update)
                           "each, Eq. 2's estimates on one target trunk: docs/performance.md)")
 
 
+def or_fail(fn: Callable, *args):
+    """`fn(*args)`, or for the ValueError a room raises, its reason as one
+    line and exit 2."""
+    try:
+        return fn(*args)
+    except ValueError as e:
+        fail(str(e))
+
+
 def make_env(scene: str, height: int, width: int, layout_seed: int = 0):
     """The env of a scene, or one line and exit 2 for a name that is none."""
     from navctl.common.sim.env import UAVNavEnv
 
-    try:
-        return UAVNavEnv(scene, height=height, width=width, layout_seed=layout_seed)
-    except ValueError as e:
-        fail(str(e))
+    return or_fail(lambda: UAVNavEnv(scene, height=height, width=width, layout_seed=layout_seed))
 
 
 def scenes(env: str, actors: int | None = None) -> list[str]:
     """navctl.common.sim.scenes.scene_list, or one line and exit 2."""
     from navctl.common.sim.scenes import scene_list
 
-    try:
-        return scene_list(env, actors)
-    except ValueError as e:
-        fail(str(e))
+    return or_fail(scene_list, env, actors)
 
 
 def parse_sets(items: list[str]) -> dict:
     """--set items as config overrides, or one line and exit 2."""
     from navctl.common.algorithm.config import parse_sets as parse
 
-    try:
-        return parse(items)
-    except ValueError as e:
-        fail(str(e))
+    return or_fail(parse, items)
 
 
 def run_config(algo: str, preset: str, steps: Optional[int], items: list[str], resume: bool, out: Path,
@@ -176,10 +176,7 @@ def check_device(name: str) -> str:
     """A torch device this machine has, or one line and exit 2."""
     from navctl.learner.core import check_device as check
 
-    try:
-        return check(name)
-    except ValueError as e:
-        fail(str(e))
+    return or_fail(check, name)
 
 
 def diverged(e: Exception) -> None:
