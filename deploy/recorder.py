@@ -5,7 +5,7 @@ Channels (JSON messages with JSON schemas, MCAP's well-known encodings):
 `/<vehicle>/depth` is a `foxglove.RawImage` (32FC1, metres) so the camera
 shows as an image; `/<vehicle>/observation` carries the rest of each
 observation (pose, range) and shares the depth frame's MCAP `sequence`
-(the observation's seq); `/<vehicle>/command`, `/control`, `/goal`,
+(the observation's seq) and publish time (its stamp); `/<vehicle>/command`, `/control`, `/goal`,
 `/telemetry` and `/bridge` are the decoded messages; `/<vehicle>/rejected`
 records what failed to decode and why. Floats survive JSON exactly, so a
 replay sees the very numbers the pilot saw.
@@ -136,12 +136,13 @@ def read_flight(path: Path) -> tuple[dict[str, list], str]:
     from mcap.exceptions import McapError
     from mcap.reader import NonSeekingReader
 
-    docs: dict[str, list[tuple[int, bytes]]] = {}
+    docs: dict[str, list[tuple[int, int, bytes]]] = {}
     cut = ""
     with open(path, "rb") as f:
         try:   # in file order (log_time_order would read the whole file before the first message)
             for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
-                docs.setdefault(channel.topic.rsplit("/", 1)[-1], []).append((message.sequence, message.data))
+                docs.setdefault(channel.topic.rsplit("/", 1)[-1], []).append(
+                    (message.sequence, message.publish_time, message.data))
         except (McapError, struct.error, ValueError) as e:   # ValueError: a damaged compressed chunk
             if not docs:
                 raise ValueError(f"{path} is not an MCAP flight record ({type(e).__name__}: {e})") from None
@@ -152,18 +153,20 @@ def read_flight(path: Path) -> tuple[dict[str, list], str]:
         raise ValueError(f"{path} holds messages that are not navctl's ({type(e).__name__}: {e})") from None
 
 
-def _decode_flight(raw: dict[str, list[tuple[int, bytes]]]) -> dict[str, list]:
-    docs = {kind: [(seq, json.loads(data)) for seq, data in items] for kind, items in raw.items()}
-    depth = {seq: doc for seq, doc in docs.get("depth", [])}
+def _decode_flight(raw: dict[str, list[tuple[int, int, bytes]]]) -> dict[str, list]:
+    docs = {kind: [((seq, stamp), json.loads(data)) for seq, stamp, data in items] for kind, items in raw.items()}
+    # a frame and its observation share seq and stamp; the seq alone repeats
+    # when the sensor restarts (it counts from 0 again) within one recording
+    depth = {key: doc for key, doc in docs.get("depth", [])}
     out: dict[str, list] = {"rejected": [d for _, d in docs.get("rejected", [])]}
     for kind in Recorder.TOPICS:
         name = "bridge" if kind == "bridge_state" else kind
         cls = P.MESSAGES[kind]
         arrays = {f.name for f in fields(cls) if str(f.type) == "np.ndarray"}
         msgs = []
-        for seq, doc in docs.get(name, []):
+        for key, doc in docs.get(name, []):
             if kind == "observation":
-                img = depth[seq]
+                img = depth[key]
                 doc["depth"] = np.frombuffer(base64.b64decode(img["data"]), "<f4").reshape(img["height"],
                                                                                            img["width"])
             for a in arrays - {"depth"}:
@@ -196,7 +199,9 @@ def replay(path: Path, policy, scene: str | None = None, tolerance_deg: float = 
 
     flight, cut = read_flight(path)
     core = None
-    obs = {o.seq: o for o in flight["observation"]}
+    obs: dict[int, list[P.Observation]] = {}   # by seq: a restarted sensor repeats them
+    for o in flight["observation"]:
+        obs.setdefault(o.seq, []).append(o)
     report = ReplayReport(cut=cut)
     last = 0
     for c in flight["command"]:
@@ -204,7 +209,9 @@ def replay(path: Path, policy, scene: str | None = None, tolerance_deg: float = 
             continue
         last = c.decision
         report.decisions += 1
-        o = obs.get(c.obs_seq)
+        # the pilot flies only on observations fresher than max_obs_age by its
+        # clock, so the one a decision used is the nearest in time of its seq
+        o = min(obs.get(c.obs_seq, ()), key=lambda o: abs(o.stamp - c.stamp), default=None)
         if o is None:
             report.missing_observations += 1
             continue

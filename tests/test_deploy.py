@@ -689,37 +689,50 @@ def test_a_recorder_killed_mid_flight_leaves_every_complete_message_readable(tmp
         read_flight(tmp_path / "junk.mcap")
 
 
-def test_sim_vehicle_obeys_an_onnx_pilot_straight_from_the_bus(tmp_path):
+def test_sim_vehicle_obeys_an_onnx_pilot_straight_from_the_bus_twice_and_both_flights_replay(tmp_path):
     """No bridge: the simulated vehicle takes the pilot's commands from the bus;
-    the pilot runs the exported ONNX policy and takes its goal from the bus."""
+    the pilot runs the exported ONNX policy and takes its goal from the bus.
+    The vehicle flies, stops and starts again under the same pilot (its
+    sensor counts from 0 again), and the recording of both flights replays
+    decision for decision."""
+    from navctl.deploy.recorder import Recorder, read_flight
+
     onnx = tmp_path / "policy.onnx"
     subprocess.run([NAVCTL, "export", "-c", str(MODEL), "--onnx", str(onnx)], check=True, capture_output=True,
                    timeout=120)
     endpoint = free_tcp_endpoint()
     session = open_session("peer", listen=[endpoint])
+    flight = tmp_path / "two-flights.mcap"
+    recorder = Recorder(session, VEHICLE, flight, log=lambda _: None)
     bus = ["--vehicle", VEHICLE, "--connect", endpoint]
-    sim = _deploy("sim-vehicle", "--env", "open", *bus, "--seed", "2", "--timeout", "60")
     pilot = _deploy("pilot", "-c", str(onnx), "--runtime", "onnx", "--env", "open", *bus)
-    from navctl.deploy.ground import Ground
-
-    ground = Ground(session, VEHICLE)
+    sim = None
     try:
-        records = (json.loads(line) for line in sim.stdout if line.startswith("{"))  # its JSON lines
-        start = next(records)
-        assert start["event"] == "start" and start["input"] == "bus"
-        goal = subprocess.run([NAVCTL, "deploy", "goal", f"{start['goal'][0]},{start['goal'][1]}", "--vehicle",
-                               VEHICLE, "--connect", endpoint, "--timeout", "60"], capture_output=True, text=True,
-                              timeout=90)
-        assert goal.returncode == 0 and "the pilot steers for it" in goal.stdout, goal.stdout + goal.stderr
-        outcome = next(records)
-        assert outcome["outcome"] == "arrival", outcome
-        assert ground.wait(lambda g: g.command is not None, 5)
-        trained_steps = int(checkpoint.read_state(MODEL)["step"])  # the exported policy's version
-        assert ground.command.policy_step == trained_steps and ground.command.attention.shape == (4,)
+        for _ in range(2):
+            sim = _deploy("sim-vehicle", "--env", "open", *bus, "--seed", "2", "--timeout", "60")
+            records = (json.loads(line) for line in sim.stdout if line.startswith("{"))  # its JSON lines
+            start = next(records)
+            assert start["event"] == "start" and start["input"] == "bus"
+            goal = subprocess.run([NAVCTL, "deploy", "goal", f"{start['goal'][0]},{start['goal'][1]}", "--vehicle",
+                                   VEHICLE, "--connect", endpoint, "--timeout", "60"], capture_output=True,
+                                  text=True, timeout=90)
+            assert goal.returncode == 0 and "the pilot steers for it" in goal.stdout, goal.stdout + goal.stderr
+            outcome = next(records)
+            assert outcome["outcome"] == "arrival", outcome
+            _stop(sim)
     finally:
-        _stop(pilot, sim)
-        ground.close()
+        _stop(pilot, *([sim] if sim else []))
+        recorded = recorder.close()
         session.close()
+    assert recorded["observation"] > 100 and recorded["command"] > 40
+    flying = [c for c in read_flight(flight)[0]["command"] if not c.hold]
+    trained_steps = int(checkpoint.read_state(MODEL)["step"])  # the exported policy's version
+    assert flying and all(c.policy_step == trained_steps and c.attention.shape == (4,) for c in flying)
+    rep = subprocess.run([NAVCTL, "deploy", "replay", str(flight), "-c", str(onnx), "--runtime", "onnx", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert rep.returncode == 0, rep.stdout + rep.stderr
+    back = json.loads(rep.stdout)
+    assert back["identical"] and back["decisions"] >= 20 and back["missing_observations"] == 0, back
 
 
 def test_deploy_commands_refuse_bad_arguments(tmp_path):
