@@ -15,13 +15,23 @@ import typer
 from navctl.common.files import write_atomic
 
 
+class _Group(typer.core.TyperGroup):
+    """Lists each command with its whole summary, wrapped (click cuts it
+    with "..." at the terminal's width)."""
+
+    def format_commands(self, ctx, formatter) -> None:
+        rows = [(name, cmd.get_short_help_str(limit=10 ** 6)) for name in self.list_commands(ctx)
+                if (cmd := self.get_command(ctx, name)) is not None and not cmd.hidden]
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
 def command_group(help: str, **kwargs) -> typer.Typer:
-    """A `navctl` command group. Markdown help: with typer's default (rich)
-    markup the command listings keep the docstrings' line breaks, so every
-    summary came out broken mid-sentence; markdown joins them (and renders
-    `code`; a `<placeholder>` would be read as HTML, so help texts write
-    NAME instead)."""
-    return typer.Typer(no_args_is_help=True, rich_markup_mode="markdown", help=help, **kwargs)
+    """A `navctl` command group. Plain help (click's formatter), not typer's
+    rich tables: those cut option names, choices and defaults with an
+    ellipsis in an 80-column terminal; this one wraps every line."""
+    return typer.Typer(no_args_is_help=True, rich_markup_mode=None, cls=_Group, help=help, **kwargs)
 
 
 ConnectOpt = typer.Option([], "--connect", help="Zenoh endpoint(s) to connect to, e.g. tcp/HOST:7447")

@@ -83,7 +83,7 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
              by_detour: bool = typer.Option(False, "--by-detour", help="also split success by how far the "
                                             "shortest free path detours from the straight line"),
              as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
-    """Evaluate a trained policy: success / collision / timeout rates (Fig. 6),
+    """Evaluate a trained policy: success / collision / timeout rates (Figure 6),
     flight steps of collision episodes (Table II), mean return, the bearing
     of every obstacle hit, and for a hierarchical policy how its master
     shares the flying among the sub-policies."""
@@ -115,7 +115,7 @@ def plot_curves(runs: list[Path] = typer.Argument(..., help="run folders (their 
                 out: Path = typer.Option(Path("curves.png"), "--out", "-o"),
                 metric: str = typer.Option("success_rate", help="an eval field: success_rate, mean_return, ..."),
                 baseline: list[Path] = typer.Option([], help="eval / rollout JSON drawn as a horizontal line")) -> None:
-    """Training curves (Fig. 5): evaluation `metric` against env steps, mean and
+    """Training curves (Figure 5): evaluation `metric` against env steps, mean and
     spread across the seeds of each algorithm and scene."""
     from navctl.common.figures import curves_figure
     from navctl.learner.metrics import eval_curve
@@ -146,7 +146,7 @@ def plot_bars(evals: list[Path] = typer.Argument(..., help="JSON files of navctl
               out: Path = typer.Option(Path("outcomes.png"), "--out", "-o"),
               labels: list[str] = typer.Option([], "--label", help="bar labels in the files' order "
                                                                    "(default: each file's algo or policy)")) -> None:
-    """Success / collision / timeout bars per policy and scene (Fig. 6)."""
+    """Success / collision / timeout bars per policy and scene (Figure 6)."""
     from navctl.common.figures import outcome_bars
 
     if labels and len(labels) != len(evals):
@@ -170,7 +170,7 @@ def plot_attention(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c
                    moment: str = typer.Option("turn", help="straight (smallest yaw rate), turn (largest) "
                                                            "or near (closest obstacle)")) -> None:
     """The T frames of one moment of a flight with their attention weights and
-    the yaw rate chosen (Figs. 7-9)."""
+    the yaw rate chosen (Figures 7-9)."""
     from navctl.common.algorithm import checkpoint
     from navctl.common.figures import MOMENTS, attention_moment
 

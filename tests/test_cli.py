@@ -115,19 +115,45 @@ def test_plot_bars_takes_labels(tmp_path):
 
 
 def test_help_lists_every_command_with_its_summary_unbroken():
-    """The listings join a docstring's wrapped lines (typer's rich markup kept
-    them, and every summary broke mid-sentence)."""
-    def listing(*group: str) -> list[str]:
+    """The listings give each command's whole summary, one sentence joined
+    from the docstring's wrapped lines and wrapped to the terminal, not cut."""
+    def listing(*group: str) -> str:
         proc = subprocess.run([NAVCTL, *group, "--help"], capture_output=True, text=True, timeout=60,
-                              env={**os.environ, "COLUMNS": "200"})
+                              env={**os.environ, "COLUMNS": "80"})
         assert proc.returncode == 0, proc.stderr
-        return proc.stdout.splitlines()
+        return " ".join(proc.stdout.split())
 
-    assert any("train " in line and "local actor processes over a loopback Zenoh bus (no router)" in line
-               for line in listing())
-    assert any("fly " in line and "simulated sensors -> bus -> pilot -> bus -> bridge -> MAVLink" in line
-               for line in listing("deploy"))
-    assert any("each logging to ROOT/NAME.log" in line for line in listing("experiment", "run"))
+    assert ("train Train one algorithm: a learner and N local actor processes over a loopback Zenoh bus (no "
+            "router), or with --serial the one-process loop. env" in listing())
+    assert "rates (Figure 6), flight steps" in listing()
+    assert "fly The whole chain on this machine: simulated sensors -> bus -> pilot -> bus -> bridge -> MAVLink" in \
+        listing("deploy")
+    assert "each logging to ROOT/NAME.log" in listing("experiment", "run")
+    assert "(Figure 5)" in listing("plot") and "(Figures 7-9)" in listing("plot")
+
+
+def test_every_help_text_shows_every_option_whole_at_80_columns():
+    """No option name, choice list or default is cut off in a narrow
+    terminal (typer's rich tables cut them with an ellipsis)."""
+    import typer
+
+    from navctl.cli import app
+
+    def walk(cmd, path: tuple[str, ...]):
+        yield path, cmd
+        for name, sub in getattr(cmd, "commands", {}).items():
+            yield from walk(sub, (*path, name))
+
+    seen = 0
+    for path, cmd in walk(typer.main.get_command(app), ("navctl",)):
+        ctx = cmd.context_class(cmd, info_name=" ".join(path), terminal_width=80, max_content_width=80)
+        text = cmd.get_help(ctx)
+        assert "\u2026" not in text and max(map(len, text.splitlines())) <= 80, (path, text)
+        for param in cmd.params:
+            for opt in (*param.opts, *param.secondary_opts):
+                assert opt in text or isinstance(param, typer.core.TyperArgument), (path, opt)
+        seen += 1
+    assert seen > 40
 
 
 # -- flags that would switch safety off ----------------------------------------

@@ -45,10 +45,15 @@ def env_list(as_json: bool = typer.Option(False, "--json", help="print JSON inst
                f"starts and goals lie in the flyable area (a {cfg.passage_radius} m probe fits)")
 
 
+# navctl.common.sim.baselines.BASELINES (not imported here: it loads pybullet)
+BaselineOpt = typer.Option("greedy", help="who flies: greedy (straight at the goal), random, or planner "
+                                          "(privileged: a shortest path around the scene's known obstacles)")
+
+
 def env_show(env: str = EnvOpt, out: Path = typer.Option(Path("env.png"), "--out", "-o"),
              seed: int = SeedOpt, layout_seed: int = LayoutOpt,
              steps: int = typer.Option(12, help="steps flown before the picture"),
-             policy: str = typer.Option("greedy", help="who flies them: greedy, random or planner"),
+             policy: str = BaselineOpt,
              height: int = 144, width: int = 256) -> None:
     """Top view and one depth frame, side by side, as a PNG."""
     from navctl.common.figures import env_figure
@@ -73,7 +78,7 @@ def env_show(env: str = EnvOpt, out: Path = typer.Option(Path("env.png"), "--out
 
 
 def env_rollout(env: str = EnvOpt,
-                policy: str = typer.Option("greedy", help="random or greedy"),
+                policy: str = BaselineOpt,
                 episodes: int = typer.Option(20, min=1), seed: int = SeedOpt,
                 layout_seed: int = LayoutOpt, height: int = 144, width: int = 256,
                 as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
