@@ -44,6 +44,7 @@ from navctl.common.algorithm.agent import Agent, AgentPolicy
 from navctl.common.algorithm.config import TrainConfig
 from navctl.common.algorithm.rollout import run_episode
 from navctl.common.evaluation import EVAL_SEED, run_episodes
+from navctl.common.rate import RecentRate
 from navctl.common.sim.env import UAVNavEnv
 from navctl.common.wire import protocol as P
 
@@ -236,8 +237,10 @@ class Actor:
         self.sent_since_status, self.seen_status = 0, 0
         self.episodes = self.env_steps = self.successes = self.collisions = self.timeouts = 0
         self.returns: deque[float] = deque(maxlen=20)
-        self.rate = (time.monotonic(), 0)
-        self.steps_per_s = 0.0
+        # over 30 s: a throttled actor flies a batch, then waits for credit,
+        # and over one 2 s stats period it would read 0 or twice the truth
+        self.rate = RecentRate(window_s=30.0)
+        self.rate.add(time.monotonic(), 0)
         self.next_stats = 0.0
 
     # -- weights ---------------------------------------------------------------
@@ -362,6 +365,7 @@ class Actor:
                 result = run_episodes(env, AgentPolicy(self.agent), self.cfg.eval_episodes, EVAL_SEED)
                 for o in result.outcomes:
                     self.count_episode(o)
+                self.env_steps += round(result.mean_steps * result.episodes)   # flown, not sent
                 self.returns.append(result.mean_return)
                 crash = -1.0 if result.mean_collision_steps is None else result.mean_collision_steps
                 self.eval_pub.put(P.encode(P.EvalReport(
@@ -386,16 +390,13 @@ class Actor:
         if not force and now < self.next_stats:
             return
         self.next_stats = now + self.spec.stats_every_s
-        t0, s0 = self.rate
-        if now > t0:
-            self.steps_per_s = (self.env_steps - s0) / (now - t0)
-        self.rate = (now, self.env_steps)
+        steps_per_s = self.rate.add(now, self.env_steps)
         self.stats_pub.put(P.encode(P.ActorStats(
             actor=self.spec.actor, role=self.spec.role, incarnation=self.incarnation, host=socket.gethostname()[:64] or "?",
             pid=os.getpid(), env=self.spec.env, episodes=self.episodes, env_steps=self.env_steps,
             successes=self.successes, collisions=self.collisions, timeouts=self.timeouts,
             mean_return=float(np.mean(self.returns)) if self.returns else 0.0,
-            steps_per_s=self.steps_per_s, applied_version=max(self.version, 0),
+            steps_per_s=steps_per_s, applied_version=max(self.version, 0),
             restarts=self.spec.restarts, rejected=P.saturate(self.link.rejected.count))))
 
     def run(self) -> None:

@@ -18,6 +18,13 @@ whole by `admit`, and `insert` refuses one whose sequence number leaps more
 than `SEQ_WINDOW` batches ahead (an honest stream cannot: an actor sends only
 while the learner hears it); both raise ProtocolError and change nothing.
 
+The ingest also rebuilds each actor's episodes from the stream (return,
+length, outcome: Eq. 7 ends an episode with +1 at arrival and -1 at a crash,
+a timeout truncates it), so a distributed run writes the same episode
+records as a serial one; an episode with a transition this learner did not
+insert (lost, stale, orphaned, or begun before it heard the actor) is
+counted in `partial_episodes` instead.
+
 Memory is bounded whatever peers send: each actor's id map is a fixed ring
 of `ID_MEMORY` slots, and at most `MAX_ACTORS` actors are tracked; when the
 table is full, an actor not heard for `AGE_OUT_S` makes room for a new one,
@@ -28,6 +35,7 @@ from __future__ import annotations
 
 import time
 from array import array
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -72,6 +80,21 @@ class ActorTrack:
     ids: IdRing = field(default_factory=IdRing)
     heard: float = 0.0      # monotonic time of the last batch
     refused: int = 0        # batches of this actor refused (contract, sequence)
+    whole: bool = False     # every transition of the running episode was inserted
+    ret: float = 0.0        # the running episode's return and length so far
+    length: int = 0
+
+
+@dataclass
+class EpisodeEnd:
+    """An episode of an actor whose every transition was inserted."""
+
+    actor: str
+    transition: int         # the ingest's count of inserted transitions at its last one
+    episode: int            # ...and of episode ends
+    ret: float
+    length: int
+    outcome: str            # arrival, crash or timeout
 
 
 @dataclass
@@ -85,6 +108,7 @@ class IngestCounts:
     orphaned: int = 0
     broken_windows: int = 0
     episode_ends: int = 0   # inserted sub transitions that ended an episode
+    partial_episodes: int = 0   # ...of them, episodes with a transition not inserted
 
 
 class Ingest:
@@ -96,6 +120,8 @@ class Ingest:
         self.actors: dict[str, ActorTrack] = {}
         self.counts = IngestCounts()
         self.per_sub = [0] * contract.n_sub  # sub transitions inserted into each ring
+        # whole episodes since the last take_finished (bounded: a caller that never takes keeps the newest)
+        self.finished: deque[EpisodeEnd] = deque(maxlen=4096)
 
     def _track(self, msg: Experience) -> ActorTrack:
         """This actor's track; a new incarnation (a restarted process) starts
@@ -116,8 +142,16 @@ class Ingest:
                                     f"no room for {msg.actor}", reason="quota")
             del self.actors[oldest]
         refused = track.refused if track is not None else 0
-        track = self.actors[msg.actor] = ActorTrack(msg.incarnation, next_seq=msg.seq, refused=refused)
+        # a process's first batch starts its first episode; a later one is mid-episode
+        track = self.actors[msg.actor] = ActorTrack(msg.incarnation, next_seq=msg.seq, refused=refused,
+                                                    whole=msg.seq == 0)
         return track
+
+    def take_finished(self) -> list[EpisodeEnd]:
+        """The whole episodes ended since the last call."""
+        done = list(self.finished)
+        self.finished.clear()
+        return done
 
     def admit(self, msg: Experience, learner_version: int) -> None:
         """The run's contract, before a batch takes any room: ProtocolError
@@ -142,9 +176,11 @@ class Ingest:
             c.duplicate += 1
             return 0
         c.lost += msg.seq - track.next_seq
+        track.whole &= msg.seq == track.next_seq
         track.next_seq = msg.seq + 1
         if self.max_policy_lag is not None and learner_version - msg.policy_version > self.max_policy_lag:
             c.stale += 1
+            track.whole = False
             return 0
         c.batches += 1
         ids = track.ids
@@ -162,8 +198,17 @@ class Ingest:
                 self.per_sub[k] += 1
                 c.episode_ends += te or tr
                 added += 1
+                track.ret, track.length = track.ret + r, track.length + 1
             else:
                 c.orphaned += 1
+                track.whole = False
+            if te or tr:
+                if track.whole:
+                    self.finished.append(EpisodeEnd(msg.actor, c.transitions + added, c.episode_ends, track.ret, track.length,
+                                                    "timeout" if tr else "arrival" if r > 0 else "crash"))
+                elif o in ids and n in ids:
+                    c.partial_episodes += 1
+                track.whole, track.ret, track.length = True, 0.0, 0
         if self.replay.master is not None:
             for o, n, k, r, te, tr, s in zip(msg.master_obs.tolist(), msg.master_next.tolist(),
                                              msg.choice.tolist(), msg.master_reward.tolist(),

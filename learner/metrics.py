@@ -13,25 +13,7 @@ from typing import IO, Any, Callable
 
 from navctl.common import runfolder
 from navctl.common.evaluation import EvalResult
-
-
-class RecentRate:
-    """Env steps per second over the last `window_s` seconds, for progress
-    lines and their ETA. Ten seconds between lines hold one or two of an
-    actor's 32-64-step batches, so a rate over just that gap jumps by a
-    factor of two from line to line; the seed phase, faster than the rest,
-    leaves the window after `window_s`."""
-
-    def __init__(self, window_s: float = 300.0):
-        self.window_s = window_s
-        self.samples: deque[tuple[float, int]] = deque()
-
-    def add(self, t: float, steps: int) -> float:
-        self.samples.append((t, steps))
-        while len(self.samples) > 2 and t - self.samples[1][0] >= self.window_s:
-            self.samples.popleft()
-        (t0, s0), (t1, s1) = self.samples[0], self.samples[-1]
-        return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
+from navctl.common.rate import RecentRate
 
 
 def _append_lines(path: Path) -> IO[str]:
@@ -49,22 +31,37 @@ def _append_lines(path: Path) -> IO[str]:
 
 
 class Metrics:
-    def __init__(self, out: Path, total: int, log: Callable[[str], None] = print, every_s: float = 10.0,
-                 start_step: int = 0):
+    """One run's records and progress lines, the same for the serial loop and
+    the distributed learner: episode records as episodes end, and every
+    `every_s` a "train" record and a console line with the last 50
+    episodes' success / crash / return, env steps and updates per second,
+    and the time left.
+
+    The rates and the ETA count from the end of the seed phase: random
+    acting without updates runs many times faster than learning, and a rate
+    that averages it in promises a run in minutes that takes hours. Until
+    the seed phase ends the line says so instead of guessing."""
+
+    def __init__(self, out: Path, total: int, seed_steps: int = 0, log: Callable[[str], None] = print,
+                 every_s: float = 10.0, start_step: int = 0, start_updates: int = 0,
+                 clock: Callable[[], float] = time.monotonic):
         from torch.utils.tensorboard import SummaryWriter
 
         self.out = Path(out)
         self.file = _append_lines(self.out / runfolder.METRICS)
         self.tb = SummaryWriter(str(self.out / runfolder.TENSORBOARD))
-        self.total, self.log, self.every_s = total, log, every_s
+        self.total, self.seed_steps, self.log, self.every_s, self.clock = total, seed_steps, log, every_s, clock
         self.recent: deque[str] = deque(maxlen=50)
         self.returns: deque[float] = deque(maxlen=50)
         self.losses: dict[str, float] = {}
-        self.n_updates = 0
-        self.t0 = self.t_last = time.perf_counter()
-        self.updates_last = 0
-        self.rate = RecentRate()
-        self.rate.add(self.t0, start_step)  # a resumed run's rate counts from where it resumed
+        self.t_last = clock()
+        self.learning = start_step >= seed_steps
+        self._rates_from(self.t_last, start_step, start_updates)  # a resumed run's count from where it resumed
+
+    def _rates_from(self, t: float, step: int, updates: int) -> None:
+        self.steps_rate, self.updates_rate = RecentRate(), RecentRate()
+        self.steps_rate.add(t, step)
+        self.updates_rate.add(t, updates)
 
     def write(self, kind: str, step: int, values: dict[str, Any], tag: str | None = None) -> None:
         """One record of `kind`; its numbers also go to TensorBoard under `tag` (default: the kind)."""
@@ -75,33 +72,44 @@ class Metrics:
                 self.tb.add_scalar(f"{tag or kind}/{k}", v, step)
 
     def add_update(self, out: dict[str, float] | None) -> None:
+        """An update's losses (the newest of each go into the next train record)."""
         if out:
-            self.n_updates += 1
             self.losses.update(out)
 
-    def episode(self, counters, ret: float, info: dict[str, Any], epsilon: float) -> None:
-        step = counters.env_steps
-        self.recent.append(info["outcome"])
+    def episode(self, step: int, episode: int, ret: float, outcome: str, length: int, **extra: Any) -> None:
+        """An episode that ended at env step `step` (the run's count)."""
+        self.recent.append(outcome)
         self.returns.append(ret)
-        self.write("episode", step, {"episode": counters.episodes, "return": ret, "outcome": info["outcome"],
-                                      "length": info["step"]})
-        now = time.perf_counter()
-        if now - self.t_last < self.every_s and step < self.total:
-            return
-        dt = now - self.t_last
-        ups = (self.n_updates - self.updates_last) / max(dt, 1e-9)
-        steps_per_s = self.rate.add(now, step)
-        self.t_last, self.updates_last = now, self.n_updates
+        self.write("episode", step, {"episode": episode, "return": ret, "outcome": outcome, "length": length,
+                                      **extra})
+
+    def due(self) -> bool:
+        """True when the next progress line is due."""
+        return self.clock() - self.t_last >= self.every_s
+
+    def progress(self, step: int, episodes: int, updates: int, epsilon: float,
+                 extra: dict[str, Any] | None = None, tail: str = "") -> None:
+        """A "train" record (with `extra`) and a console line (ending in `tail`)."""
+        now = self.t_last = self.clock()
+        if not self.learning and step >= self.seed_steps:
+            self.learning = True
+            self._rates_from(now, step, updates)
+        steps_per_s, ups = self.steps_rate.add(now, step), self.updates_rate.add(now, updates)
+        known = self.steps_rate.known
+        eta_s = max(self.total - step, 0) / steps_per_s if self.learning and steps_per_s > 0 else None
         n = len(self.recent)
-        success = self.recent.count("arrival") / n
-        crash = self.recent.count("crash") / n
-        eta = (self.total - step) / max(steps_per_s, 1e-9)
-        self.write("train", step, {"updates_per_s": ups, "env_steps_per_s": steps_per_s, "epsilon": epsilon,
-                                    "success_recent": success, "return_recent": sum(self.returns) / n,
-                                    **self.losses})
-        self.log(f"step {step:>7}/{self.total}  ep {counters.episodes:>5}  success {success:4.0%}  "
-                 f"crash {crash:4.0%}  return {sum(self.returns) / n:+6.2f}  {steps_per_s:5.1f} steps/s  "
-                 f"{ups:5.1f} upd/s  eta {eta / 60:5.1f} min")
+        window = {"success_recent": self.recent.count("arrival") / n, "crash_recent": self.recent.count("crash") / n,
+                  "return_recent": sum(self.returns) / n} if n else {}
+        self.write("train", step, {"episodes": episodes, "updates": updates, "epsilon": epsilon, **window,
+                                    **({"updates_per_s": ups, "env_steps_per_s": steps_per_s} if known else {}),
+                                    **({"eta_s": round(eta_s, 1)} if eta_s is not None else {}),
+                                    **(extra or {}), **self.losses})
+        rates = (f"success {window['success_recent']:4.0%}  crash {window['crash_recent']:4.0%}  "
+                 f"return {window['return_recent']:+6.2f}") if n else "success   -   crash   -   return     - "
+        eta = (f"eta {eta_s / 60:5.1f} min" if eta_s is not None
+               else f"eta after the seed phase ({self.seed_steps} steps)" if not self.learning else "eta     -")
+        speed = f"{steps_per_s:5.1f} steps/s  {ups:5.1f} upd/s" if known else "    - steps/s      - upd/s"
+        self.log(f"step {step:>7}/{self.total}  ep {episodes:>5}  {rates}  {speed}{tail}  {eta}")
 
     def eval(self, step: int, result: EvalResult, env: str | None = None) -> None:
         """An evaluation; `env` names the scene where a run evaluates on several

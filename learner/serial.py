@@ -44,16 +44,20 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
     log(algo.replay.describe())
     env = UAVNavEnv(env_name, height=cfg.height, width=cfg.width)
     eval_env = UAVNavEnv(env_name, height=cfg.height, width=cfg.width)
-    metrics = Metrics(out, total=cfg.total_steps, log=log, start_step=algo.counters.env_steps)
+    c = algo.counters
+    metrics = Metrics(out, total=cfg.total_steps, seed_steps=cfg.seed_steps, log=log, start_step=c.env_steps,
+                      start_updates=sum(c.sub_updates))
     agent = algo.make_agent(seed)
     if "agent_rng" in state:
         agent.rng.bit_generator.state = state["agent_rng"]
-    c = algo.counters
     next_eval = state.get("next_eval", cfg.eval_every)
     next_ckpt = (c.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
 
     def mode() -> tuple[str, float]:
         return ("random" if c.env_steps < cfg.seed_steps else "explore"), algo.epsilon()
+
+    def progress() -> None:
+        metrics.progress(c.env_steps, c.episodes, sum(c.sub_updates), algo.epsilon())
 
     credit = state.get("update_credit", 0.0)  # updates owed, `replay_ratio` more after each step
 
@@ -69,6 +73,8 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
         if c.env_steps >= next_eval:
             next_eval += cfg.eval_every
             metrics.eval(c.env_steps, evaluate(algo, eval_env, cfg.eval_episodes))
+        if metrics.due():
+            progress()
 
     def saved() -> dict:
         return {"agent_rng": agent.rng.bit_generator.state, "next_eval": next_eval, "update_credit": credit}
@@ -78,12 +84,16 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
         if cfg.algo.hierarchical and c.env_steps >= cfg.seed_steps:
             metrics.add_update(algo.update_master(cfg.master_updates))
         c.episodes += 1
-        metrics.episode(c, ep.ret, ep.info, algo.epsilon())
+        metrics.episode(c.env_steps, c.episodes, ep.ret, ep.info["outcome"], ep.info["step"])
         if c.env_steps >= next_ckpt or c.env_steps >= cfg.total_steps:
             next_ckpt = (c.env_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
             algo.save(out, saved())
+    progress()
     if stop():
         algo.save(out, saved())
+        log(f"stopped: checkpoint at step {c.env_steps} -> {checkpoint.resolve(out)}")
+    elif c.env_steps >= cfg.total_steps:
+        log(f"done: checkpoint at step {c.env_steps} -> {checkpoint.resolve(out)}")
     metrics.close()
     env.close()
     eval_env.close()

@@ -50,7 +50,7 @@ from navctl.common.wire import protocol as P
 from navctl.learner.contract import Contract
 from navctl.learner.core import HTARADrQ, TrainingDiverged
 from navctl.learner.ingest import MAX_ACTORS, Ingest, RateLimiter
-from navctl.learner.metrics import Metrics, RecentRate, evaluated_boundaries
+from navctl.learner.metrics import Metrics, evaluated_boundaries
 
 FREE_CREDIT = 1_000_000  # what "no limit" looks like to an actor
 LEARNER_EXPOSES = ("feed this learner experience, read its weights, and send its actors forged weights "
@@ -109,7 +109,7 @@ class Learner:
         self.limiter = RateLimiter(None if opts.free_running else cfg.replay_ratio,
                                    min_inserts=refill, slack=opts.slack)
         c = self.algo.counters
-        self.start_sub, self.start_steps = np.array(c.sub_updates), c.env_steps
+        self.start_sub, self.start_steps, self.start_episodes = np.array(c.sub_updates), c.env_steps, c.episodes
         self.inbox: queue.Queue[tuple[P.Experience, int]] = queue.Queue(opts.queue_batches)  # (batch, bytes)
         self.queued_transitions = 0       # in the inbox, not yet inserted (callback and inserter change it)
         self.queued_bytes = 0
@@ -297,36 +297,25 @@ class Learner:
             epsilon=self.algo.epsilon(), insert_credit=n(credit),
             rejects={k: n(v) for k, v in self.rejections.by_reason.items()})
 
-    def _progress(self, st: P.LearnerStatus, steps_per_s: float, metrics: Metrics,
-                  last: dict[str, tuple[int, int]]) -> None:
-        """One console line and one metrics record; episode outcomes come from
-        the actors' cumulative stats (differences since the last line)."""
-        eps = wins = 0
-        for s in self.actor_stats.values():
-            if s.role != "train":
-                continue
-            e0, w0 = last.get(s.incarnation, (0, 0))
-            eps, wins = eps + s.episodes - e0, wins + s.successes - w0
-            last[s.incarnation] = (s.episodes, s.successes)
-        for gone in set(last) - {s.incarnation for s in self.actor_stats.values()}:
-            del last[gone]
-        success = wins / eps if eps else float("nan")
-        ing = self.ingest.counts
-        metrics.write("train", st.env_steps, {
-            "updates": st.updates, "version": st.version, "updates_per_s": st.updates_per_s,
-            "env_steps_per_s": steps_per_s, "replay_fill": st.replay_fill, "lost_batches": st.lost_batches,
+    def _progress(self, st: P.LearnerStatus, metrics: Metrics) -> None:
+        """The episodes the ingest rebuilt since the last call as episode
+        records, then the progress line and train record (the serial loop's
+        fields, and the bus's)."""
+        with self.algo.lock:
+            ended = self.ingest.take_finished()
+            ing = self.ingest.counts
+            counts = {"duplicates": ing.duplicate, "orphaned": ing.orphaned, "partial_episodes": ing.partial_episodes,
+                      "skipped_updates": self.algo.skipped}
+        for e in ended:
+            metrics.episode(self.start_steps + e.transition, self.start_episodes + e.episode, e.ret, e.outcome,
+                            e.length, actor=e.actor)
+        actors = sum(s.role == "train" for s in self.actor_stats.values())
+        metrics.progress(st.env_steps, self.algo.counters.episodes, st.updates, st.epsilon, extra={
+            "version": st.version, "replay_fill": st.replay_fill, "lost_batches": st.lost_batches,
             "stale_dropped": st.stale_dropped, "rejected": st.rejected, "policy_lag": st.policy_lag,
-            "epsilon": st.epsilon, "episodes": self.algo.counters.episodes, "actors": len(self.actor_stats),
-            "duplicates": ing.duplicate, "orphaned": ing.orphaned, "skipped_updates": self.algo.skipped,
-            **{f"rejected_{k}": v for k, v in st.rejects.items()},
-            **({"success_recent": success} if eps else {})})
-        left = self.cfg.total_steps - st.env_steps
-        eta = left / steps_per_s / 60 if steps_per_s > 0 else float("inf")
-        self.log(f"step {st.env_steps:>7}/{self.cfg.total_steps}  v{st.version}  upd {st.updates}  "
-                 f"success {'  - ' if not eps else f'{success:4.0%}'}  {steps_per_s:5.1f} steps/s  "
-                 f"{st.updates_per_s:5.1f} upd/s  replay {st.replay_fill:4.0%}  lost {st.lost_batches}  "
-                 f"stale {st.stale_dropped}  lag {st.policy_lag:5.0f}  actors {len(self.actor_stats)}  "
-                 f"eta {eta:5.1f} min")
+            "actors": actors, **counts, **{f"rejected_{k}": v for k, v in st.rejects.items()}},
+            tail=f"  v{st.version}  replay {st.replay_fill:4.0%}  lost {st.lost_batches}  stale {st.stale_dropped}  "
+                 f"lag {st.policy_lag:5.0f}  actors {actors}")
 
     # -- the run ---------------------------------------------------------------
 
@@ -338,7 +327,8 @@ class Learner:
         opts, c = self.opts, self.algo.counters
         session = open_session("peer", opts.listen, opts.connect, opts.zenoh_config, insecure=opts.insecure,
                                exposes=LEARNER_EXPOSES)
-        metrics = Metrics(opts.out, total=self.cfg.total_steps, log=self.log)
+        metrics = Metrics(opts.out, total=self.cfg.total_steps, seed_steps=self.cfg.seed_steps, log=self.log,
+                          every_s=opts.log_every_s, start_step=c.env_steps, start_updates=sum(c.sub_updates))
         self.weights_pub = P.publisher(session, self.keys.weights)
         status_pub = P.publisher(session, self.keys.learner_status)
         decls = [session.declare_subscriber(self.keys.experience_all, self._on_experience),
@@ -354,11 +344,8 @@ class Learner:
         where = ([f"listening on {', '.join(opts.listen)}"] if opts.listen else []) + \
             ([f"connected to {', '.join(opts.connect)}"] if opts.connect else [])
         self.log(f"learner of run {opts.run!r} ({self.cfg.algo.name}) up, " + (", ".join(where) or "on its config's bus"))
-        t_last = t_log = t_ckpt = time.monotonic()
+        t_last = t_ckpt = time.monotonic()
         u_last, s_last = sum(c.sub_updates), c.env_steps
-        rate = RecentRate()
-        rate.add(t_log, c.env_steps)
-        seen: dict[str, tuple[int, int]] = {}
         final_eval = self.cfg.total_steps // self.cfg.eval_every * self.cfg.eval_every
         last_eval: dict[str, int] = {}  # scene -> step of its newest evaluation report
         budget_end = None
@@ -378,9 +365,8 @@ class Learner:
                 status_pub.put(P.encode(st))
                 while not self.evals.empty():
                     self._log_eval(self.evals.get(), metrics, last_eval)
-                if now - t_log >= opts.log_every_s:
-                    self._progress(st, rate.add(now, c.env_steps), metrics, seen)
-                    t_log = now
+                if metrics.due():
+                    self._progress(st, metrics)
                 if now - t_ckpt >= opts.checkpoint_every_s:
                     t_ckpt = now
                     self.want_checkpoint.set()
@@ -389,7 +375,7 @@ class Learner:
             for t in threads:
                 t.join(timeout=60)
             if self.error is None:
-                self._progress(self.status(0.0, 0.0), rate.add(time.monotonic(), c.env_steps), metrics, seen)
+                self._progress(self.status(0.0, 0.0), metrics)
                 self._save()
                 self.log(f"checkpoint at step {c.env_steps}, weights v{c.version} -> {checkpoint.resolve(opts.out)}")
             token.undeclare()

@@ -95,6 +95,12 @@ def test_train_with_local_actors(tmp_path):
     assert any(r["kind"] == "eval" and r["episodes"] == 2 for r in records)
     assert re.search(r"eval @ \d+ on open: success \d+%", proc.stdout), "the log names each evaluation's scene"
     assert any(r["kind"] == "train" and r["lost_batches"] == 0 for r in records)
+    # the serial loop's episode records and progress fields, rebuilt from the actors' stream
+    episodes = [r for r in records if r["kind"] == "episode"]
+    assert episodes and all(r["outcome"] in ("arrival", "crash", "timeout") and r["length"] > 0
+                            and r["actor"].startswith("actor-") for r in episodes), episodes[:3]
+    assert len(episodes) + records[-1]["partial_episodes"] >= 0.8 * c["episodes"]
+    assert re.search(r"ep +\d+  success +(\d+%|-)  crash +(\d+%|-)  return +([-+][\d.]+|-) .* eta ", proc.stdout)
     assert json.loads((run / "run.json").read_text())["mode"] == "distributed"
     # resumed to a larger budget: the new evaluator's catch-up at once repeats the
     # 300-step boundary the first run evaluated, and that repeat is not logged

@@ -84,6 +84,39 @@ def test_windows_span_batches_and_never_mix_actors():
         assert int(batch.next_frames[i, -1, 0, 2]) == steps[-1] + 1  # s' follows s
 
 
+def test_whole_episodes_come_back_as_records_and_broken_ones_are_counted():
+    """The learner rebuilds each actor's episodes (return, length, outcome)
+    from the stream for its episode records; one it did not see whole is
+    counted, not recorded with a wrong return."""
+    ingest, _ = make_ingest()
+    a = FakeActor("a", 1, length=7)
+    for _ in range(7):
+        ingest.insert(a.batch(3), 0)                     # 21 transitions: three episodes, reward 1 a step
+    got = [(e.actor, e.ret, e.length, e.outcome, e.transition, e.episode) for e in ingest.take_finished()]
+    assert got == [("a", 7.0, 7, "arrival", 7, 1), ("a", 7.0, 7, "arrival", 14, 2), ("a", 7.0, 7, "arrival", 21, 3)]
+    assert ingest.take_finished() == []
+    a.batch(3)                                           # lost: steps 1-3 of the fourth episode
+    for _ in range(4):
+        ingest.insert(a.batch(3), 0)
+    assert [(e.ret, e.length) for e in ingest.take_finished()] == [(7.0, 7)]   # the fifth, whole
+    assert ingest.counts.partial_episodes == 1
+    # Eq. 7's ends: -1 at a crash; a timeout truncates
+    for last_reward, truncated, outcome in ((-1.0, False, "crash"), (-1.0, True, "timeout")):
+        b = FakeActor("b" + outcome, 2, length=3)
+        msg = b.batch(3)
+        msg = dataclasses.replace(msg, reward=np.array([0.5, 0.25, last_reward], np.float32),
+                                  terminated=np.array([False, False, not truncated]),
+                                  truncated=np.array([False, False, truncated]))
+        ingest.insert(msg, 0)
+        assert [(e.ret, e.outcome) for e in ingest.take_finished()] == [(0.75 + last_reward, outcome)]
+    # an actor met mid-stream (a learner restarted under it): its running episode began unseen
+    c = FakeActor("c", 3, length=5)
+    c.batch(2)
+    ingest.insert(c.batch(2), 0)
+    ingest.insert(c.batch(2), 0)
+    assert ingest.take_finished() == [] and ingest.counts.partial_episodes == 2
+
+
 def test_lost_duplicate_stale_and_new_incarnation_are_counted():
     ingest, _ = make_ingest(lag=2)
     a = FakeActor("a", 1)

@@ -279,18 +279,46 @@ def test_a_metrics_line_torn_by_a_kill_costs_that_record_not_the_curve(tmp_path)
     assert curve == [(5000, 0.5), (10000, 0.75)]
 
 
-def test_progress_rate_is_steady_over_its_window_and_forgets_the_seed_phase():
+def test_progress_rate_is_steady_over_its_window():
     """Batches of 64 steps every 10-20 s: the rate over one 10 s gap jumps
     between 0 and 6.4 steps/s; over the window it is the true 3.2."""
-    from navctl.learner.metrics import RecentRate
+    from navctl.common.rate import RecentRate
 
     rate = RecentRate(window_s=300.0)
-    assert rate.add(0.0, 1000) == 0.0  # one sample: no rate yet
-    assert rate.add(10.0, 3000) == 200.0  # the seed phase, fast
-    seen = [rate.add(10.0 + 10 * i, 3000 + 64 * (i // 2)) for i in range(1, 200)]
-    late = seen[60:]
+    assert rate.add(0.0, 3000) == 0.0  # one sample: no rate yet
+    seen = [rate.add(10 * i, 3000 + 64 * (i // 2)) for i in range(1, 200)]
+    late = seen[40:]
     assert all(abs(r - 3.2) < 0.15 for r in late), (min(late), max(late))
     assert len(rate.samples) <= 32  # old samples leave the window
+
+
+def test_progress_counts_its_rates_and_eta_from_the_end_of_the_seed_phase(tmp_path):
+    """Random acting in the seed phase runs at 200 steps/s, learning at 3.2:
+    no ETA is promised before learning starts, and the first ones after it
+    are the learning rate's, not an average with the seed phase (which
+    predicted 13.5 minutes for a run of 7-8 hours)."""
+    from navctl.learner.metrics import Metrics
+
+    t, lines = [0.0], []
+    m = Metrics(tmp_path, total=100_000, seed_steps=2000, log=lines.append, every_s=10.0, clock=lambda: t[0])
+    t[0] = 5.0
+    m.progress(1000, 10, 0, 1.0)
+    assert "eta after the seed phase (2000 steps)" in lines[-1] and "200.0 steps/s" in lines[-1]
+    t[0] = 10.0
+    m.progress(2000, 20, 0, 1.0)
+    for k in range(1, 13):   # a minute of learning: 64 steps every 20 s
+        t[0] = 10.0 + 10 * k
+        m.episode(2000 + 32 * k, 20 + k, 1.0 if k % 2 else -1.0, "arrival" if k % 2 else "crash", 32)
+        m.progress(2000 + 64 * (k // 2), 20 + k, 64 * (k // 2), 0.9)
+    m.close()
+    eta_min = float(lines[-1].split("eta")[1].split()[0])
+    assert eta_min == pytest.approx((100_000 - 2384) / 3.2 / 60, rel=0.1), lines[-1]
+    assert "3.2 steps/s" in lines[-1] and "3.2 upd/s" in lines[-1]
+    assert "success  50%  crash  50%  return  +0.00" in lines[-1]
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["kind"] for r in records].count("episode") == 12
+    last = records[-1]
+    assert last["kind"] == "train" and last["crash_recent"] == 0.5 and last["eta_s"] == pytest.approx(60 * eta_min, rel=0.01)
 
 
 @pytest.mark.parametrize("ratio", [0.25, 2.0])
