@@ -98,8 +98,9 @@ class MavlinkAutopilot:
     def offboard(self) -> str:
         return self.dialect.modes["offboard"]
 
-    def _ack(self, command: int, ok: bool) -> None:
-        self.link.mav.command_ack_send(command, M.mav.MAV_RESULT_ACCEPTED if ok else M.mav.MAV_RESULT_DENIED)
+    def _ack(self, command: int, ok: bool, result: int | None = None) -> None:
+        self.link.mav.command_ack_send(command, result if result is not None else
+                                       M.mav.MAV_RESULT_ACCEPTED if ok else M.mav.MAV_RESULT_DENIED)
 
     def _set_mode(self, mode: str, why: str, now: float) -> None:
         if mode != self.mode:
@@ -117,7 +118,7 @@ class MavlinkAutopilot:
                 self.target = Setpoint(float(m.vx), -float(m.yaw_rate), -float(m.vz))
                 self.target_time = now
             elif kind == "COMMAND_LONG" and m.command == M.mav.MAV_CMD_COMPONENT_ARM_DISARM:
-                force = int(m.param2) == M.FORCE_DISARM
+                force = m.param2 == M.FORCE_DISARM   # unused params may be NaN (MAVSDK sends them so)
                 ok = m.param1 == 1.0 or on_ground or force  # no disarm in flight unless forced (kill)
                 if ok:
                     self.armed = m.param1 == 1.0
@@ -131,6 +132,18 @@ class MavlinkAutopilot:
                 if ok:
                     self._set_mode(mode, "requested", now)
                 self._ack(m.command, ok)
+            elif kind == "COMMAND_LONG" and m.command == M.mav.MAV_CMD_NAV_LAND:   # MAVSDK's action.land()
+                if self.armed:
+                    self._set_mode(self.dialect.modes["land"], "requested", now)
+                self._ack(m.command, self.armed)
+            elif kind == "COMMAND_LONG" and m.command == M.mav.MAV_CMD_REQUEST_MESSAGE \
+                    and m.param1 == M.mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                self._ack(m.command, True)
+                self.link.mav.autopilot_version_send(
+                    M.mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                    | M.mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
+            elif kind == "COMMAND_LONG":   # answered, so a ground station does not wait out its timeout
+                self._ack(m.command, False, M.mav.MAV_RESULT_UNSUPPORTED)
 
     def setpoint(self, now: float, on_ground: bool) -> Setpoint:
         """Read the link, then what the airframe should do now."""
@@ -161,6 +174,10 @@ class MavlinkAutopilot:
                                          M.mav.MAV_STATE_ACTIVE if self.armed else M.mav.MAV_STATE_STANDBY)
             self.battery = max(0.0, 1.0 - (now - self.t0) / 3600.0)  # an hour of flight
             self.link.mav.sys_status_send(0, 0, 0, 0, 12600, -1, int(self.battery * 100), 0, 0, 0, 0, 0, 0)
+            landed = (M.mav.MAV_LANDED_STATE_ON_GROUND if sim.z <= 0.0 or not self.armed
+                      else M.mav.MAV_LANDED_STATE_LANDING if self.mode == self.dialect.modes["land"]
+                      else M.mav.MAV_LANDED_STATE_IN_AIR)
+            self.link.mav.extended_sys_state_send(M.mav.MAV_VTOL_STATE_MC, landed)
             self.next_heartbeat = now + 1.0
         if now >= self.next_stream:
             v = sim.velocity()

@@ -319,6 +319,63 @@ def test_sim_autopilot_arms_switches_mode_obeys_setpoints_and_holds_when_they_st
         ap.close()
 
 
+def test_mavsdk_flies_the_sim_vehicle_as_it_would_px4():
+    """An independent MAVLink stack (MAVSDK, the C++ library behind its
+    native Python binding) drives `deploy sim-vehicle --mavlink` as it would
+    PX4: connect, arm, offboard with body-frame velocity and yaw-rate
+    setpoints, fly, hold, land, disarmed on the ground."""
+    from mavsdk import Autopilot, ComponentType, Configuration, ConnectionResult, Mavsdk
+    from mavsdk.plugins.action import Action
+    from mavsdk.plugins.offboard import Offboard, VelocityBodyYawspeed
+    from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry
+
+    def until(cond, timeout_s: float = 10.0) -> bool:
+        deadline = time.time() + timeout_s
+        while not cond():
+            if time.time() > deadline:
+                return False
+            time.sleep(0.05)
+        return True
+
+    port = free_udp_port()
+    sim = _deploy("sim-vehicle", "--env", "open", "--vehicle", VEHICLE, "--listen", free_tcp_endpoint(),
+                  "--mavlink", f"udpin:127.0.0.1:{port}", "--autopilot", "px4", "--start", "0,0", "--yaw", "1.5708",
+                  "--timeout", "120")
+    mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        assert mavsdk.add_any_connection(f"udpout://127.0.0.1:{port}") == ConnectionResult.SUCCESS
+        system = mavsdk.first_autopilot(60.0)
+        assert system is not None and system.autopilot_type() == Autopilot.PX4
+        tel, action, offboard = Telemetry(system), Action(system), Offboard(system)
+        assert until(lambda: tel.landed_state() == LandedState.ON_GROUND)
+        action.arm()
+        assert until(tel.armed)
+        offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))   # PX4: stream first, then start
+        offboard.start()
+        assert until(lambda: tel.flight_mode() == FlightMode.OFFBOARD)
+        p0, yaw0 = tel.position_velocity_ned().position, tel.attitude_euler().yaw_deg
+        assert abs(yaw0) < 1.0   # ENU 90 deg = north = NED 0 deg
+        offboard.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 20.0))  # forward, turning right
+        time.sleep(3.0)
+        p1, yaw1 = tel.position_velocity_ned().position, tel.attitude_euler().yaw_deg
+        turned = (yaw1 - yaw0 + 180.0) % 360.0 - 180.0
+        moved = math.hypot(p1.north_m - p0.north_m, p1.east_m - p0.east_m)
+        print(f"offboard 3 s at 1 m/s, 20 deg/s right: turned {turned:.1f} deg, moved {moved:.2f} m")
+        assert 30.0 < turned < 62.0 and 1.8 < moved < 3.2 and p1.east_m > p0.east_m   # clockwise: towards east
+        assert tel.in_air()
+        action.hold()
+        assert until(lambda: tel.flight_mode() == FlightMode.HOLD)
+        assert until(lambda: math.hypot(tel.position_velocity_ned().velocity.north_m_s,
+                                        tel.position_velocity_ned().velocity.east_m_s) < 0.1, 5.0)
+        action.land()
+        assert until(lambda: tel.landed_state() == LandedState.ON_GROUND and not tel.armed(), 20.0)
+        assert tel.position_velocity_ned().position.down_m > -0.05
+    finally:
+        mavsdk.destroy()
+        _stop(sim)
+    assert sim.returncode == 0
+
+
 def test_dialects_map_modes_both_ways():
     for d in M.DIALECTS.values():
         for mode, name in d.modes.items():
