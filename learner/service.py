@@ -272,8 +272,10 @@ class Learner:
         it stops: those of the evaluators seen, and with local actors (one
         evaluator per scene) every scene of the run. Each is awaited apart, as a
         joint run's evaluators report one after another and the first to report
-        must not end the run before the others' last point is on its curve."""
-        seen = {s.env for s in self.actor_stats.values() if s.role == "eval"}
+        must not end the run before the others' last point is on its curve.
+        An evaluator of a scene the run does not fly is not awaited: its
+        reports are refused."""
+        seen = {s.env for s in self.actor_stats.values() if s.role == "eval" and (s.env in self.scenes or not self.scenes)}
         return seen | set(self.scenes) if self.opts.expect_evaluator else seen
 
     def status(self, updates_per_s: float, ingest_per_s: float) -> P.LearnerStatus:

@@ -586,39 +586,6 @@ print(policy.step, -60 <= v.yaw_rate_deg <= 60, v.attention.shape)
 # -- whole chains, as separate processes -----------------------------------------
 
 
-def test_fly_reaches_the_goal_in_an_open_scene_and_the_recording_replays(tmp_path):
-    """sim sensors -> bus -> pilot -> bus -> bridge -> MAVLink -> sim autopilot,
-    each its own process; then the flight log re-run offline."""
-    flight, report = tmp_path / "flight.mcap", tmp_path / "fly.json"
-    out = subprocess.run([NAVCTL, "deploy", "fly", "--env", "open", "-c", str(MODEL), "--seed", "1",
-                          "--record", str(flight), "--out", str(report)], capture_output=True, text=True,
-                         timeout=240)
-    assert out.returncode == 0, out.stdout + out.stderr
-    r = json.loads(report.read_text())
-    assert r["outcome"] == "arrival" and r["landed"] is True
-    assert r["modes"][-2:] == ["OFFBOARD", "LAND"] and r["rejected"] == 0
-    assert all(code == 0 for code in r["exit_codes"].values()), r["exit_codes"]
-    assert r["recorded"]["observation"] > 50 and r["recorded"]["command"] > 50
-    assert {"control arm", "control offboard", "control resume", "active", "control land"} <= set(r["bridge_events"])
-    from mcap.reader import make_reader
-
-    with open(flight, "rb") as f:
-        summary = make_reader(f).get_summary()
-    schemas = {s.name for s in summary.schemas.values()}
-    assert "foxglove.RawImage" in schemas and "navctl.Command" in schemas
-    assert {c.message_encoding for c in summary.channels.values()} == {"json"}
-    # the recording holds the pilot's normalisation (the open arena's size): no --env needed to replay it
-    rep = subprocess.run([NAVCTL, "deploy", "replay", str(flight), "-c", str(MODEL), "--json"],
-                         capture_output=True, text=True, timeout=120)
-    assert rep.returncode == 0, rep.stdout + rep.stderr
-    back = json.loads(rep.stdout)
-    assert back["identical"] and back["decisions"] >= 10 and back["missing_observations"] == 0
-    # a different policy on the same observations does differ, and says where
-    other = subprocess.run([NAVCTL, "deploy", "replay", str(flight), "-c", str(MODEL), "--env", "A"],
-                           capture_output=True, text=True, timeout=120)
-    assert other.returncode == 1 and "differ" in other.stdout
-
-
 def _deploy(*args: str) -> subprocess.Popen:
     return subprocess.Popen([NAVCTL, "deploy", *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 

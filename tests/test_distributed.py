@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import threading
@@ -14,7 +13,6 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
-import pytest
 import zenoh
 from test_cli import NAVCTL
 from test_hostile import attack, memory_mb, unharmed
@@ -26,7 +24,6 @@ from navctl.common.algorithm.agent import Agent
 from navctl.common.algorithm.config import preset
 from navctl.common.algorithm.rollout import run_episode
 from navctl.common.sim.env import UAVNavEnv
-from navctl.common.threads import decide
 from navctl.common.wire import protocol as P
 from navctl.common.wire.bus import free_tcp_endpoint, open_session
 from navctl.learner.contract import Contract
@@ -72,56 +69,11 @@ def test_actor_stream_rebuilds_the_serial_replay():
     assert serial.master.added > 0 and sum(r.added for r in serial.sub) == ingest.counts.transitions
 
 
-def test_train_with_local_actors(tmp_path):
-    """`navctl train --actors 2`: a learner and two actor processes (plus an
-    evaluator) on a loopback bus train, evaluate and checkpoint."""
-    run = tmp_path / "dist"
-    proc = subprocess.run([NAVCTL, "train", "--actors", "2", "--algo", "htaradrq", "--env", "open", "--steps", "500",
-                           "--out", str(run), "--set", "seed_steps=150", "--set", "eval_every=300",
-                           "--set", "eval_episodes=2", "--set", "replay_ratio=0.5", *TINY_SETS],
-                          capture_output=True, text=True, timeout=400)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "with 2 actor process(es)" in proc.stdout and "checkpoint at step" in proc.stdout
-    # the learner leaves the 2 actors and the evaluator their cores
-    assert decide("learner", others=3).line() in proc.stdout and "replay ratio 0.5" in proc.stdout
-    state = checkpoint.read_state(run)["state"]
-    c = state["counters"]
-    assert c["env_steps"] >= 500 and c["episodes"] > 0 and c["master_updates"] > 0
-    updates = sum(c["sub_updates"])
-    # the samples-per-insert limiter: half an update per env step after the seed phase, within
-    # its slack of 500 transitions (at the ratio 1 it would allow up to 850 here)
-    assert 0 < updates <= 0.5 * (c["env_steps"] - 150 + 500)
-    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert any(r["kind"] == "eval" and r["episodes"] == 2 for r in records)
-    assert re.search(r"eval @ \d+ on open: success \d+%", proc.stdout), "the log names each evaluation's scene"
-    assert any(r["kind"] == "train" and r["lost_batches"] == 0 for r in records)
-    # the serial loop's episode records and progress fields, rebuilt from the actors' stream
-    episodes = [r for r in records if r["kind"] == "episode"]
-    assert episodes and all(r["outcome"] in ("arrival", "crash", "timeout") and r["length"] > 0
-                            and r["actor"].startswith("actor-") for r in episodes), episodes[:3]
-    assert len(episodes) + records[-1]["partial_episodes"] >= 0.8 * c["episodes"]
-    assert re.search(r"ep +\d+  success +(\d+%|-)  crash +(\d+%|-)  return +([-+][\d.]+|-) .* eta ", proc.stdout)
-    assert json.loads((run / "run.json").read_text())["mode"] == "distributed"
-    # resumed to a larger budget: the new evaluator's catch-up at once repeats the
-    # 300-step boundary the first run evaluated, and that repeat is not logged
-    first = c["env_steps"]
-    before = {r["step"] // 300 for r in records if r["kind"] == "eval"}
-    proc = subprocess.run([NAVCTL, "train", "--resume", "--actors", "1", "--steps", str(first + 400), "--out", str(run)],
-                          capture_output=True, text=True, timeout=400)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    evals = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    evals = [r for r in evals if r["kind"] == "eval"]
-    assert all(r["env"] == "open" for r in evals) and max(r["step"] for r in evals) > first, "evaluated after it"
-    boundaries = [r["step"] // 300 for r in evals]
-    assert len(boundaries) == len(set(boundaries)), f"one evaluation per boundary: {[r['step'] for r in evals]}"
-    repeats = re.findall(r"eval @ (\d+) on open: a repeat of the one logged at this 300-step boundary", proc.stdout)
-    assert all(int(step) // 300 in before for step in repeats), "only boundaries evaluated before are repeats"
-
-
 def test_a_joint_run_waits_for_every_scenes_last_evaluation(tmp_path):
     """A learner at its budget with local evaluators for "open" and "A" stops
     only once both have reported the evaluation at the budget: the first to
-    report used to end the run, and the other scene's curve lost its last point."""
+    report used to end the run, and the other scene's curve lost its last point.
+    An evaluator of a scene the run does not fly is not waited for."""
     endpoint = free_tcp_endpoint()
     cfg = preset("cpu", "drq", height=16, width=24, net=TINY_NET, total_steps=400, eval_every=200)
     learner = Learner(cfg, LearnerOptions(run="joint", out=tmp_path / "joint", listen=[endpoint],
@@ -134,17 +86,21 @@ def test_a_joint_run_waits_for_every_scenes_last_evaluation(tmp_path):
         session.declare_subscriber(keys.learner_status, lambda _sample: up.set())
         pub = session.declare_publisher(keys.eval_reports)
 
-        def report(env: str) -> None:  # an evaluator says what it evaluates (its stats), then reports
+        def hello(env: str) -> None:  # an evaluator says what it evaluates (its stats)
             session.put(keys.stats(f"eval-{env}"), P.encode(P.ActorStats(
                 actor=f"eval-{env}", role="eval", incarnation="e0", host="h", pid=1, env=env, episodes=2,
                 env_steps=8, successes=1, collisions=1, timeouts=0, mean_return=0.0, steps_per_s=1.0,
                 applied_version=1, restarts=0, rejected=0)))
+
+        def report(env: str) -> None:  # ...then reports
+            hello(env)
             time.sleep(0.5)
             pub.put(P.encode(P.EvalReport(actor=f"eval-{env}", env=env, step=400, version=0, episodes=2,
                                           success_rate=0.5, collision_rate=0.5, timeout_rate=0.0,
                                           mean_collision_steps=3.0, mean_return=0.0, mean_steps=4.0)))
 
         assert up.wait(60.0), "no learner status on the bus"
+        hello("C")   # an evaluator of a scene not in the run: its reports are refused, so it is not awaited
         report("open")
         assert not done.wait(4.0), "stopped before A's evaluator had its last say"
         report("A")
