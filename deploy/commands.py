@@ -1,9 +1,10 @@
 """`navctl deploy ...`: the field-deployment commands (pilot, bridge,
-sim-vehicle, control, goal, fly, record, replay)."""
+sim-vehicle, control, goal, fly, record, watch, replay)."""
 
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -289,6 +290,41 @@ def record_cmd(vehicle: str = VehicleOpt, out: Path = typer.Option(..., "--out",
     counts = rec.close()
     session.close()
     typer.echo(f"wrote {out}: " + ", ".join(f"{n} {k}" for k, n in sorted(counts.items())))
+
+
+@deploy_app.command()
+def watch(vehicle: str = VehicleOpt,
+          every: float = bounded(0.5, (0.05, 10.0), help="seconds between redraws"),
+          seconds: Optional[float] = bounded(None, (0.0, 7 * 86_400.0, True),
+                                             help="stop after this long (default: Ctrl-C)"),
+          connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt,
+          insecure: bool = InsecureOpt) -> None:
+    """A live terminal view of the vehicle: mode, pose, goal, the pilot's
+    commands with sub-policy and attention, the bridge's safety state and
+    refusals, stream rates; redrawn in place on a terminal, printed frame
+    after frame otherwise."""
+    import shutil
+    import sys
+
+    from navctl.deploy.watch import Watch
+
+    _check_vehicle(vehicle)
+    stop = stop_on_signals()
+    session = _session(connect, [], zenoh_config, insecure, "forge what this view shows")
+    view = Watch(session, vehicle)
+    tty = sys.stdout.isatty()
+    deadline = None if seconds is None else time.monotonic() + seconds
+    try:
+        while not stop.is_set():
+            frame = view.render(shutil.get_terminal_size((100, 40)).columns)
+            typer.echo(("\x1b[H\x1b[2J" if tty else "") + frame + ("" if tty else "\n"))
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                break
+            stop.wait(every if left is None else min(every, left))
+    finally:
+        view.close()
+        session.close()
 
 
 @deploy_app.command()

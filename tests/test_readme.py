@@ -61,6 +61,7 @@ AS_RUN: dict[str, str | None] = {
     "navctl deploy bridge --vehicle uav1 --mavlink /dev/ttyACM0 --baud 921600":
         f"navctl deploy bridge --vehicle uav1 --mavlink {MAVLINK} --connect {EP}",
     "navctl deploy control --vehicle uav1 arm": f"navctl deploy control --vehicle uav1 arm --connect {EP}",
+    "navctl deploy watch --vehicle uav1": f"navctl deploy watch --vehicle uav1 --connect {EP} --seconds 3",
     "navctl export --checkpoint models/htaradrq-B-cpu --onnx policy.onnx":
         "navctl export --checkpoint models/htaradrq-B-cpu --onnx policy.onnx",
 }
@@ -287,7 +288,16 @@ def test_readme_flying(tmp_path):
             if "acknowledged by the bridge" in proc.stdout or time.time() > deadline:
                 break
         assert proc.returncode == 0 and "acknowledged by the bridge" in proc.stdout, proc.stdout + proc.stderr
-    finally:
-        sh.stop()
-    sh.run("navctl export --checkpoint models/htaradrq-B-cpu --onnx policy.onnx")
+        bus = ["--vehicle", "uav1", "--connect", sh.slots["ep"]]
+        for order in (["goal", "1.0,2.5"], ["control", "offboard"], ["control", "resume"]):   # B's seed-0 goal
+            done = subprocess.run([NAVCTL, "deploy", *order, *bus], capture_output=True, text=True, timeout=60)
+            assert done.returncode == 0, done.stdout + done.stderr
+        frames = sh.run("navctl deploy watch --vehicle uav1").stdout.split("navctl deploy watch - vehicle uav1")
+        print(frames[-1])
+        last = frames[-1]
+        assert len(frames) >= 5 and "vehicle   px4 OFFBOARD ARMED" in last and "bridge    ACTIVE" in last
+        assert re.search(r"pilot     yaw rate +[-+]\d+\.\d deg/s  speed 1\.00 m/s  sub-policy \d", last), last
+        assert re.search(r"attention \S{4}  (\d\.\d\d ){4}", last) and "goal      (1.00, 2.50)" in last
+        assert float(re.search(r"observation (\d+\.\d)/s", last).group(1)) > 5 and "decisions (newest last)" in last
+    finally:    sh.run("navctl export --checkpoint models/htaradrq-B-cpu --onnx policy.onnx")
     assert (tmp_path / "policy.onnx").stat().st_size > 100_000
