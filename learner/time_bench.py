@@ -44,6 +44,14 @@ def _records(metrics: Path, offset: int) -> tuple[list[dict[str, Any]], int]:
     return records, offset + end
 
 
+def _rates(record: dict[str, Any], before: dict[str, Any]) -> dict[str, Any]:
+    """A train record's rates, or `before` if it has none (the first line
+    after the seed phase, whose window has just begun)."""
+    if "env_steps_per_s" not in record:
+        return before
+    return {k: record.get(k) for k in ("env_steps_per_s", "updates_per_s", "actors", "step")}
+
+
 def time_to_success(out: Path, env: str = "A", target: float | None = 0.9, minutes: float = 15.0,
                     train_args: tuple[str, ...] = (), log: Callable[[str], None] = print) -> dict[str, Any]:
     """Train into `out` (a new folder) until an evaluation reaches `target`
@@ -65,7 +73,7 @@ def time_to_success(out: Path, env: str = "A", target: float | None = 0.9, minut
                 records, offset = _records(out / "run" / runfolder.METRICS, offset)
                 for r in records:
                     if r["kind"] == "train":
-                        rates = {k: r.get(k) for k in ("env_steps_per_s", "updates_per_s", "actors", "step")}
+                        rates = _rates(r, rates)
                         continue
                     point = {"seconds": round(r["time"] - t0, 1), "step": r["step"],
                              "success_rate": r["success_rate"], "episodes": r["episodes"]}
@@ -82,6 +90,8 @@ def time_to_success(out: Path, env: str = "A", target: float | None = 0.9, minut
                 except subprocess.TimeoutExpired:
                     child.kill()
                     child.wait()
+    for r in _records(out / "run" / runfolder.METRICS, offset)[0]:   # the progress written as it stopped
+        rates = _rates(r, rates) if r["kind"] == "train" else rates
     wall = time.time() - t0
     steps = max((p["step"] for p in curve), default=0)
     return {"benchmark": "time-to-success", "env": env, "target": target, "minutes": minutes,
