@@ -1,5 +1,5 @@
 """`navctl deploy ...`: the field-deployment commands (pilot, bridge,
-sim-vehicle, control, goal, fly, record, watch, replay)."""
+sim-vehicle, control, goal, fly, record, watch, foxglove, replay)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Optional
 import typer
 
 from navctl.clikit import (ConnectOpt, InsecureOpt, JsonOpt, OutOpt, ZenohConfigOpt, bounded, command_group,
-                           default_connect, fail, give_result, progress, stop_on_signals)
+                           default_connect, fail, give_result, or_fail, progress, stop_on_signals)
 from navctl.common.limits import within
 from navctl.deploy.safety import BRIDGE_LIMITS as LIMITS
 from navctl.deploy.safety import PILOT_RATE_HZ
@@ -325,6 +325,33 @@ def watch(vehicle: str = VehicleOpt,
     finally:
         view.close()
         session.close()
+
+
+@deploy_app.command()
+def foxglove(vehicle: str = VehicleOpt,
+             port: int = bounded(8765, (0, 65535), help="the WebSocket port (0: a free one, printed)"),
+             host: str = typer.Option("127.0.0.1", help="the interface to serve on (0.0.0.0: every one)"),
+             seconds: Optional[float] = bounded(None, (0.0, 7 * 86_400.0, True),
+                                                help="stop after this long (default: Ctrl-C)"),
+             connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt,
+             insecure: bool = InsecureOpt) -> None:
+    """The vehicle live in Foxglove: a WebSocket server with the flight
+    recorder's channels and schemas (depth image, pose, goal, commands with
+    attention, telemetry, bridge state)."""
+    from navctl.deploy.live import LiveServer
+
+    _check_vehicle(vehicle)
+    if host not in ("127.0.0.1", "localhost", "::1") and not insecure:
+        fail(f"--host {host} serves the vehicle's camera, pose and commands to anyone who can reach it "
+             "(the Foxglove server has no authentication): pass --insecure on a network you trust, or keep "
+             "127.0.0.1 and tunnel (ssh -L 8765:127.0.0.1:8765)")
+    stop = stop_on_signals()
+    session = _session(connect, [], zenoh_config, insecure, "forge what this live view shows")
+    live = or_fail(LiveServer, session, vehicle, host, port, typer.echo)
+    stop.wait(seconds)
+    counts = live.close()
+    session.close()
+    typer.echo("served " + (", ".join(f"{n} {k}" for k, n in sorted(counts.items())) or "nothing"))
 
 
 @deploy_app.command()

@@ -57,10 +57,42 @@ def _ns(t: float) -> int:
     return int(t * 1e9)
 
 
+TOPICS = ("observation", "command", "control", "goal", "telemetry", "bridge_state")   # the kinds subscribed to
+
+
+def channels(vehicle: str) -> dict[str, tuple[str, dict[str, Any]]]:
+    """Channel kind -> (topic, JSON schema): one vehicle's channels, the same
+    in a recording and on the live Foxglove server."""
+    base = f"/{vehicle}"
+    out = {"depth": (f"{base}/depth", RAW_IMAGE_SCHEMA),
+           "observation": (f"{base}/observation", _schema(P.Observation, ("depth",))),
+           "rejected": (f"{base}/rejected", {"type": "object", "title": "navctl.Rejected", "properties": {
+               "kind": {"type": "string"}, "error": {"type": "string"}, "size": {"type": "integer"}}})}
+    for kind in TOPICS[1:]:
+        out[kind] = (f"{base}/{'bridge' if kind == 'bridge_state' else kind}", _schema(P.MESSAGES[kind]))
+    return out
+
+
+def documents(kind: str, msg: Any) -> list[tuple[str, dict[str, Any], int, int]]:
+    """A decoded vehicle message as (channel kind, JSON document, stamp in ns,
+    sequence): an observation is its depth frame as a `foxglove.RawImage` and
+    the rest of it, sharing its seq and stamp."""
+    stamp = _ns(msg.stamp)
+    if kind != "observation":
+        return [(kind, _jsonable(msg), stamp, getattr(msg, "seq", 0) % 2 ** 32)]
+    h, w = msg.depth.shape
+    image = {"timestamp": {"sec": stamp // 10 ** 9, "nsec": stamp % 10 ** 9}, "frame_id": "camera",
+             "width": w, "height": h, "encoding": "32FC1", "step": 4 * w,
+             "data": base64.b64encode(msg.depth.astype("<f4").tobytes()).decode()}
+    return [("depth", image, stamp, msg.seq), ("observation", _jsonable(msg, ("depth",)), stamp, msg.seq)]
+
+
+def refusal(kind: str, error: Exception, size: int) -> dict[str, Any]:
+    return {"kind": kind, "error": str(error), "size": size}
+
+
 class Recorder:
     """Subscribes to one vehicle's keys and writes MCAP until `close`."""
-
-    TOPICS = ("observation", "command", "control", "goal", "telemetry", "bridge_state")
 
     def __init__(self, session, vehicle: str, out: Path, log: Callable[[str], None] = print):
         from mcap.writer import Writer
@@ -74,19 +106,11 @@ class Recorder:
         self.lock = threading.Lock()
         self.counts: dict[str, int] = {}
         self.channels: dict[str, int] = {}
-        base = f"/{vehicle}"
-        topics = {"depth": (f"{base}/depth", RAW_IMAGE_SCHEMA),
-                  "observation": (f"{base}/observation", _schema(P.Observation, ("depth",))),
-                  "rejected": (f"{base}/rejected", {"type": "object", "title": "navctl.Rejected", "properties": {
-                      "kind": {"type": "string"}, "error": {"type": "string"}, "size": {"type": "integer"}}})}
-        for kind in self.TOPICS[1:]:
-            name = "bridge" if kind == "bridge_state" else kind
-            topics[kind] = (f"{base}/{name}", _schema(P.MESSAGES[kind]))
-        for kind, (topic, schema) in topics.items():
+        for kind, (topic, schema) in channels(vehicle).items():
             sid = self.writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
             self.channels[kind] = self.writer.register_channel(topic, "json", sid)
         keys = self.keys.all()
-        self._subs = [session.declare_subscriber(keys[k], lambda s, k=k: self._on(k, s)) for k in self.TOPICS]
+        self._subs = [session.declare_subscriber(keys[k], lambda s, k=k: self._on(k, s)) for k in TOPICS]
 
     def _write(self, kind: str, doc: dict, log_ns: int, pub_ns: int, sequence: int = 0) -> None:
         self.writer.add_message(self.channels[kind], log_ns, json.dumps(doc).encode(), pub_ns, sequence)
@@ -100,19 +124,11 @@ class Recorder:
             msg = P.decode(payload, kind)
         except P.ProtocolError as e:
             with self.lock:
-                self._write("rejected", {"kind": kind, "error": str(e), "size": len(payload)}, now, now)
+                self._write("rejected", refusal(kind, e, len(payload)), now, now)
             return
-        stamp = _ns(msg.stamp)
         with self.lock:
-            if kind == "observation":
-                h, w = msg.depth.shape
-                image = {"timestamp": {"sec": stamp // 10 ** 9, "nsec": stamp % 10 ** 9}, "frame_id": "camera",
-                         "width": w, "height": h, "encoding": "32FC1", "step": 4 * w,
-                         "data": base64.b64encode(msg.depth.astype("<f4").tobytes()).decode()}
-                self._write("depth", image, now, stamp, msg.seq)
-                self._write("observation", _jsonable(msg, ("depth",)), now, stamp, msg.seq)
-            else:
-                self._write(kind, _jsonable(msg), now, stamp, getattr(msg, "seq", 0) % 2 ** 32)
+            for channel, doc, stamp, sequence in documents(kind, msg):
+                self._write(channel, doc, now, stamp, sequence)
 
     def close(self) -> dict[str, int]:
         for s in self._subs:
@@ -159,7 +175,7 @@ def _decode_flight(raw: dict[str, list[tuple[int, int, bytes]]]) -> dict[str, li
     # when the sensor restarts (it counts from 0 again) within one recording
     depth = {key: doc for key, doc in docs.get("depth", [])}
     out: dict[str, list] = {"rejected": [d for _, d in docs.get("rejected", [])]}
-    for kind in Recorder.TOPICS:
+    for kind in TOPICS:
         name = "bridge" if kind == "bridge_state" else kind
         cls = P.MESSAGES[kind]
         arrays = {f.name for f in fields(cls) if str(f.type) == "np.ndarray"}

@@ -6,10 +6,12 @@ does not know fails the first test, so an example cannot rot unnoticed."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import re
 import shlex
+import struct
 import subprocess
 import time
 from pathlib import Path
@@ -62,6 +64,7 @@ AS_RUN: dict[str, str | None] = {
         f"navctl deploy bridge --vehicle uav1 --mavlink {MAVLINK} --connect {EP}",
     "navctl deploy control --vehicle uav1 arm": f"navctl deploy control --vehicle uav1 arm --connect {EP}",
     "navctl deploy watch --vehicle uav1": f"navctl deploy watch --vehicle uav1 --connect {EP} --seconds 3",
+    "navctl deploy foxglove --vehicle uav1": f"navctl deploy foxglove --vehicle uav1 --connect {EP} --port 0",
     "navctl export --checkpoint models/htaradrq-B-cpu --onnx policy.onnx":
         "navctl export --checkpoint models/htaradrq-B-cpu --onnx policy.onnx",
 }
@@ -123,6 +126,33 @@ class Shell:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+
+
+async def foxglove_client(port: int, seconds: float) -> dict:
+    """A Foxglove WebSocket client (the protocol Foxglove itself speaks):
+    subscribes to every advertised channel and counts what arrives."""
+    import websockets
+
+    advertised, ids, messages, sample = {}, {}, {}, {}
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as ws:
+        deadline = time.time() + seconds
+        while (left := deadline - time.time()) > 0:
+            try:
+                m = await asyncio.wait_for(ws.recv(), left)
+            except asyncio.TimeoutError:
+                break
+            if isinstance(m, str):
+                doc = json.loads(m)
+                if doc["op"] == "advertise":
+                    for c in doc["channels"]:
+                        advertised[c["topic"]], ids[c["id"]] = json.loads(c["schema"]), c["topic"]
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                        {"id": cid, "channelId": cid} for cid in ids]}))
+            elif m[0] == 1:   # message data: opcode, subscription id, log time, payload
+                topic = ids[struct.unpack_from("<I", m, 1)[0]]
+                messages[topic] = messages.get(topic, 0) + 1
+                sample[topic] = json.loads(m[13:])
+    return {"advertised": advertised, "messages": messages, "sample": sample}
 
 
 def test_every_readme_command_is_run_by_a_test():
@@ -292,6 +322,9 @@ def test_readme_flying(tmp_path):
         for order in (["goal", "1.0,2.5"], ["control", "offboard"], ["control", "resume"]):   # B's seed-0 goal
             done = subprocess.run([NAVCTL, "deploy", *order, *bus], capture_output=True, text=True, timeout=60)
             assert done.returncode == 0, done.stdout + done.stderr
+        live = sh.start("navctl deploy foxglove --vehicle uav1")
+        port_line = live.stdout.readline()
+        received = asyncio.run(foxglove_client(int(port_line.split("ws://127.0.0.1:")[1].split()[0]), 4.0))
         frames = sh.run("navctl deploy watch --vehicle uav1").stdout.split("navctl deploy watch - vehicle uav1")
         print(frames[-1])
         last = frames[-1]
@@ -299,5 +332,16 @@ def test_readme_flying(tmp_path):
         assert re.search(r"pilot     yaw rate +[-+]\d+\.\d deg/s  speed 1\.00 m/s  sub-policy \d", last), last
         assert re.search(r"attention \S{4}  (\d\.\d\d ){4}", last) and "goal      (1.00, 2.50)" in last
         assert float(re.search(r"observation (\d+\.\d)/s", last).group(1)) > 5 and "decisions (newest last)" in last
+        # Foxglove: the recorder's channels and schemas, and live messages on each stream of a flight
+        from navctl.deploy.recorder import channels
+
+        assert received["advertised"] == {topic: schema for topic, schema in channels("uav1").values()}
+        counts = received["messages"]
+        print("foxglove messages received in 4 s:", counts)
+        assert all(counts.get(f"/uav1/{c}", 0) > 0 for c in ("depth", "observation", "command", "telemetry", "bridge"))
+        depth = received["sample"]["/uav1/depth"]
+        assert depth["encoding"] == "32FC1" and (depth["height"], depth["width"]) == (36, 64)
+        command = received["sample"]["/uav1/command"]
+        assert len(command["attention"]) == 4 and command["goal"] == [1.0, 2.5]
     finally:    sh.run("navctl export --checkpoint models/htaradrq-B-cpu --onnx policy.onnx")
     assert (tmp_path / "policy.onnx").stat().st_size > 100_000
