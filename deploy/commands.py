@@ -342,8 +342,8 @@ def foxglove(vehicle: str = VehicleOpt,
 
     _check_vehicle(vehicle)
     if host not in ("127.0.0.1", "localhost", "::1") and not insecure:
-        fail(f"--host {host} serves the vehicle's camera, pose and commands to anyone who can reach it "
-             "(the Foxglove server has no authentication): pass --insecure on a network you trust, or keep "
+        fail(f"--host {host} serves the vehicle's camera, pose and commands without authentication to anyone "
+             "who can reach it (the Foxglove server has none): pass --insecure on a network you trust, or keep "
              "127.0.0.1 and tunnel (ssh -L 8765:127.0.0.1:8765)")
     stop = stop_on_signals()
     session = _session(connect, [], zenoh_config, insecure, "forge what this live view shows")

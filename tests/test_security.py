@@ -321,6 +321,7 @@ EXPOSED = [  # beyond loopback without authentication: refused before anything s
     (["deploy", "bridge", "--vehicle", "v1", "--mavlink", "udpout:127.0.0.1:9", "--listen", "tcp/0.0.0.0:7448"],
      "command this vehicle"),
     (["deploy", "control", "hold", "--vehicle", "v1", "--connect", "tcp/192.0.2.1:7447"], "forge ground orders"),
+    (["deploy", "foxglove", "--vehicle", "v1", "--host", "0.0.0.0"], "camera, pose and commands"),
 ]
 
 
