@@ -1,31 +1,34 @@
 # Training across hosts, in miniature: a router, the learner and a group of actors,
 # each its own container, on a user/password-secured bus with navctl's access rules.
-#   docker compose -f docker/compose.yaml up --build
+#   podman-compose -f docker/compose.yaml up --build      (or docker compose ...)
+# `down` then `up` again resumes the run from its volume (--resume-if-any).
 # On real hosts run the same three services on different machines: point the
 # learner's and actors' configs at tcp/ROUTER-HOST:7447 (docker/zenoh/*-usrpwd.json5,
 # regenerate with `navctl zenoh-config`), and change every password in users.txt
 # and in the client configs first.
+x-navctl: &navctl
+  build: {context: .., dockerfile: docker/Dockerfile}
+  image: navctl
 services:
   router:
-    build: {context: .., dockerfile: docker/Dockerfile}
-    image: navctl
+    <<: *navctl
     command: ["router", "--zenoh-config", "/etc/navctl/router-usrpwd.json5"]
     volumes:
       - ./zenoh/router-usrpwd.json5:/etc/navctl/router-usrpwd.json5:ro
       - ./zenoh/users.txt:/etc/navctl/zenoh-users.txt:ro
-    ports: ["7447:7447"]
+    ports: ["127.0.0.1:7447:7447"]
   learner:
-    image: navctl
+    <<: *navctl
     depends_on: [router]
     command: ["learner", "up", "--run", "compose", "--algo", "htaradrq", "--preset", "cpu", "--env", "A",
-              "--out", "/data/runs/compose", "--zenoh-config", "/etc/navctl/learner.json5"]
+              "--out", "/data/runs/compose", "--resume-if-any", "--zenoh-config", "/etc/navctl/learner.json5"]
     volumes:
       - ./zenoh/learner-usrpwd.json5:/etc/navctl/learner.json5:ro
       - runs:/data/runs
     stop_signal: SIGINT          # finish the update in flight, checkpoint, close the session
     stop_grace_period: 60s
   actors:
-    image: navctl
+    <<: *navctl
     depends_on: [router]
     command: ["actors", "--n", "2", "--run", "compose", "--env", "A", "--prefix", "compose",
               "--zenoh-config", "/etc/navctl/actor.json5"]

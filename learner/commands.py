@@ -25,6 +25,9 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
                                                 "without --connect/--zenoh-config); tcp/0.0.0.0:7447 for other hosts"),
                connect: list[str] = ConnectOpt, zenoh_config: Optional[Path] = ZenohConfigOpt,
                resume: bool = typer.Option(False, help="continue the run in --out from its last checkpoint"),
+               resume_if_any: bool = typer.Option(False, "--resume-if-any",
+                                                  help="resume if --out has a checkpoint, else start it (what a "
+                                                       "restarted container or pod needs)"),
                steps: Optional[int] = typer.Option(None, help="env steps (default: the preset's)"),
                seed: int = typer.Option(0), free_running: bool = typer.Option(False, help="ignore the insert ratio"),
                publish_every: int = typer.Option(20, min=1, help="sub updates between weight publications"),
@@ -52,6 +55,7 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
         P.check_name("run", run)
     except P.ProtocolError as e:
         fail(str(e))
+    resume = resume or (resume_if_any and runfolder.latest_checkpoint(out) is not None)
     cfg = run_config(algo, preset, steps, sets, resume, out, variant)
     scenes(env)
     torch_threads("learner", local_actors, threads)
