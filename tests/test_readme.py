@@ -264,7 +264,7 @@ def test_readme_distributed_across_machines_on_loopback(tmp_path):
                                   cwd=tmp_path, env=sh.env, capture_output=True, text=True, timeout=60)
             doc = json.loads(proc.stdout) if proc.returncode == 0 else {}
             versions += [doc["learner"]["version"]] if doc.get("learner") else []
-            envs |= {a["env"] for a in doc.get("actors", []) if a["role"] == "train"}
+            envs |= {a["env"] for a in doc.get("actors", []) if a.get("role") == "train"}
         assert versions and max(versions) > 0 and envs >= {"A", "B", "C"}, (versions, envs)
         assert learner.wait(240) == 0
     finally:
