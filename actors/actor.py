@@ -423,7 +423,12 @@ def _die_with_supervisor() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
     except (OSError, AttributeError):  # not Linux: the supervisor's own stop still ends it
         return
-    if os.getppid() == 1:  # the supervisor died before the signal was armed
+    import multiprocessing
+
+    parent = multiprocessing.parent_process()
+    # the supervisor died before the signal was armed: this process was handed to
+    # another parent. (Not "the parent is PID 1": in a container the supervisor is.)
+    if parent is not None and os.getppid() != parent.pid:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
