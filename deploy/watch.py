@@ -32,7 +32,6 @@ class Stream:
     latest: object | None = None
     count: int = 0
     rate: RecentRate = field(default_factory=lambda: RecentRate(window_s=5.0))
-    per_s: float = 0.0
 
 
 class Watch:
@@ -61,7 +60,7 @@ class Watch:
         with self.lock:
             st = self.streams[kind]
             st.latest, st.count = msg, st.count + 1
-            st.per_s = st.rate.add(self.clock(), st.count)
+            st.rate.add(self.clock(), st.count)
             if kind == "command" and not msg.hold and (not self.commands or
                                                        self.commands[-1].decision != msg.decision):
                 self.commands.append(msg)
@@ -76,13 +75,9 @@ class Watch:
     def render(self, width: int = 100) -> str:
         """The dashboard as text (what the terminal shows)."""
         with self.lock:
-            now = self.clock()
-            for st in self.streams.values():   # a stream that stopped decays to 0/s
-                if st.rate.samples:
-                    st.per_s = st.rate.add(now, st.count)
-            return "\n".join(line[:width] for line in self._lines())
+            return "\n".join(line[:width] for line in self._lines(self.clock()))
 
-    def _lines(self) -> list[str]:
+    def _lines(self, now: float) -> list[str]:
         tel, obs, cmd = self.latest("telemetry"), self.latest("observation"), self.latest("command")
         bridge, goal = self.latest("bridge_state"), self.latest("goal")
         out = [f"navctl deploy watch - vehicle {self.vehicle} - {time.strftime('%H:%M:%S')}"]
@@ -126,7 +121,8 @@ class Watch:
             out.append(f"refused   by the bridge: {rejects}")
         else:
             out.append("bridge    no state yet")
-        out.append("rates     " + "  ".join(f"{k.replace('_state', '')} {st.per_s:.1f}/s"
+        # over the last 5 s up to now: a stream that stopped decays to 0/s
+        out.append("rates     " + "  ".join(f"{k.replace('_state', '')} {st.rate.add(now, st.count):.1f}/s"
                                             for k, st in self.streams.items() if k not in ("goal", "control")))
         undecoded = ", ".join(f"{k} {v}" for k, v in sorted(self.refused.by_reason.items())) or "none"
         out.append(f"undecoded {undecoded}")
@@ -137,8 +133,9 @@ class Watch:
         return out
 
     def _path_m(self) -> float:
-        pts = np.array(self.path) if len(self.path) > 1 else np.zeros((1, 2))
-        return float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0
+        if len(self.path) < 2:
+            return 0.0
+        return float(np.hypot(*np.diff(np.array(self.path), axis=0).T).sum())
 
     @staticmethod
     def _bars(weights: np.ndarray) -> str:

@@ -204,8 +204,9 @@ class Ingest:
                 track.whole = False
             if te or tr:
                 if track.whole:
-                    self.finished.append(EpisodeEnd(msg.actor, c.transitions + added, c.episode_ends, track.ret, track.length,
-                                                    "timeout" if tr else "arrival" if r > 0 else "crash"))
+                    outcome = "timeout" if tr else "arrival" if r > 0 else "crash"
+                    self.finished.append(EpisodeEnd(msg.actor, c.transitions + added, c.episode_ends, track.ret,
+                                                    track.length, outcome))
                 elif o in ids and n in ids:
                     c.partial_episodes += 1
                 track.whole, track.ret, track.length = True, 0.0, 0

@@ -175,7 +175,7 @@ class Learner:
             sender = self.actor_stats.get(r.actor)
             if sender is None or sender.role != "eval" or sender.env != r.env:
                 raise P.ProtocolError(f"eval: {r.actor} has not said it evaluates {r.env}", reason="eval")
-            if self.scenes and r.env not in self.scenes:
+            if not self._flies(r.env):
                 raise P.ProtocolError(f"eval: scene {r.env!r} is not one of this run's", reason="eval")
             if r.step > self.algo.counters.env_steps or r.version > self.algo.counters.version:
                 raise P.ProtocolError(f"eval: step {r.step} / v{r.version} is ahead of this learner",
@@ -267,6 +267,10 @@ class Learner:
         c = self.algo.counters
         return sum(c.sub_updates) - int(self.start_sub.sum()), c.env_steps - self.start_steps
 
+    def _flies(self, env: str) -> bool:
+        """The run flies this scene (any, where its scenes are unknown)."""
+        return not self.scenes or env in self.scenes
+
     def _evaluated_scenes(self) -> set[str]:
         """The scenes whose evaluation at the budget the learner waits for before
         it stops: those of the evaluators seen, and with local actors (one
@@ -275,7 +279,7 @@ class Learner:
         must not end the run before the others' last point is on its curve.
         An evaluator of a scene the run does not fly is not awaited: its
         reports are refused."""
-        seen = {s.env for s in self.actor_stats.values() if s.role == "eval" and (s.env in self.scenes or not self.scenes)}
+        seen = {s.env for s in self.actor_stats.values() if s.role == "eval" and self._flies(s.env)}
         return seen | set(self.scenes) if self.opts.expect_evaluator else seen
 
     def status(self, updates_per_s: float, ingest_per_s: float) -> P.LearnerStatus:
