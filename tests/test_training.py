@@ -292,6 +292,24 @@ def test_progress_rate_is_steady_over_its_window():
     assert len(rate.samples) <= 32  # old samples leave the window
 
 
+def test_a_throttled_actors_rate_never_reads_zero_between_its_batches():
+    """A learner-throttled actor flies a batch of 32 steps every 35 s and
+    reports every 2 s: over a 30-s window alone, a report found no batch
+    inside it and said 0.0 steps/s (as `status` did); reaching back over the
+    last bursts it reads within a third of the true 0.91 steps/s, and an
+    actor that stops reads 0 after four windows."""
+    from navctl.common.rate import RecentRate
+
+    rate = RecentRate(window_s=30.0)
+    rate.add(0.0, 0)
+    seen = [rate.add(2.0 * i, 32 * (int(2.0 * i) // 35)) for i in range(1, 400)]
+    late = seen[100:]
+    assert all(0.65 * 32 / 35 <= r <= 32 / 35 * 1.01 for r in late), (min(late), max(late))
+    assert len(rate.samples) <= rate.bursts + 2
+    stopped = [rate.add(800.0 + 10 * i, 32 * (800 // 35)) for i in range(1, 30)]
+    assert stopped == sorted(stopped, reverse=True) and stopped[0] > 0.2 and stopped[-1] == 0.0
+
+
 def test_progress_counts_its_rates_and_eta_from_the_end_of_the_seed_phase(tmp_path):
     """Random acting in the seed phase runs at 200 steps/s, learning at 3.2:
     no ETA is promised before learning starts, and the first ones after it
