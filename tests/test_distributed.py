@@ -13,6 +13,7 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
+import pytest
 import zenoh
 from test_cli import NAVCTL
 from test_hostile import attack, memory_mb, unharmed
@@ -325,3 +326,36 @@ def test_actors_stop_when_their_supervisor_is_killed():
     finally:
         if sup.poll() is None:
             sup.kill()
+
+
+def test_actors_fly_when_their_supervisor_is_pid_1():
+    """In a container the supervisor is the entry point, PID 1 of its PID
+    namespace. Actors that took "my parent is PID 1" for "my supervisor died"
+    killed themselves at start-up; run as PID 1 of a namespace of its own
+    (`unshare --pid`), the supervisor's actors start, wait for their learner
+    and stay up."""
+    if subprocess.run(["unshare", "--pid", "--fork", "--mount-proc", "true"], capture_output=True).returncode:
+        pytest.skip("no PID namespaces here (unshare --pid needs CAP_SYS_ADMIN)")
+    sup = subprocess.Popen(["unshare", "--pid", "--fork", "--mount-proc", "--kill-child=SIGKILL",
+                            NAVCTL, "actors", "--n", "2", "--run", "pid1", "--env", "open", "--connect",
+                            free_tcp_endpoint(), "--no-evaluators"],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(sup.stdout.readline, "")), daemon=True)
+    reader.start()
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline and sum("waiting for a learner" in ln for ln in lines) < 2:
+            time.sleep(0.2)
+        time.sleep(3.0)  # long enough for a self-killed actor's death to be reported
+        text = "".join(lines)
+        assert sum("waiting for a learner" in ln for ln in lines) >= 2, text
+        assert "restart" not in text and sup.poll() is None, text
+        # stopped as a container engine stops it: SIGTERM to PID 1 (unshare itself ignores it)
+        (pid1,) = (int(c) for t in Path(f"/proc/{sup.pid}/task").iterdir() for c in (t / "children").read_text().split())
+        os.kill(pid1, signal.SIGTERM)
+        assert sup.wait(30) == 0, "".join(lines)
+    finally:
+        if sup.poll() is None:
+            sup.kill()  # the supervisor and its namespace go with unshare (--kill-child)
+            sup.wait(10)
