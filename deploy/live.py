@@ -2,16 +2,17 @@
 server (foxglove-sdk), under exactly the channels and JSON schemas the
 flight recorder writes (navctl.deploy.recorder.channels / documents), so
 Foxglove opens a live flight as it opens a recording: the depth camera as a
-`foxglove.RawImage`, pose, goal, the pilot's commands with sub-policy and
+`foxglove.RawImage`, pose, path and goal for the 3D panel, the pilot's commands with sub-policy and
 attention, telemetry, bridge state, and what failed to decode."""
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Callable
 
 from navctl.common.wire import protocol as P
-from navctl.deploy.recorder import TOPICS, channels, documents, refusal
+from navctl.deploy.recorder import TOPICS, Documents, channels, refusal
 
 
 class LiveServer:
@@ -27,6 +28,7 @@ class LiveServer:
                          for kind, (topic, schema) in channels(vehicle).items()}
         self.server = foxglove.start_server(name=f"navctl {vehicle}", host=host, port=port, context=self.context)
         self.counts: dict[str, int] = {}
+        self.documents, self.lock = Documents(), threading.Lock()   # Zenoh calls back from several threads
         keys = P.VehicleKeys(vehicle).all()
         self._subs = [session.declare_subscriber(keys[k], lambda s, k=k: self._on(k, s)) for k in TOPICS]
         log(f"foxglove: vehicle {vehicle!r} live at ws://{host}:{self.port} (open it in Foxglove)")
@@ -38,13 +40,14 @@ class LiveServer:
     def _on(self, kind: str, sample) -> None:
         now = time.time_ns()
         payload = sample.payload.to_bytes()
-        try:
-            docs = documents(kind, P.decode(payload, kind))
-        except P.ProtocolError as e:
-            docs = [("rejected", refusal(kind, e, len(payload)), now, 0)]
-        for channel, doc, stamp, _ in docs:
-            self.channels[channel].log(doc, log_time=stamp)
-            self.counts[channel] = self.counts.get(channel, 0) + 1
+        with self.lock:
+            try:
+                docs = self.documents(kind, P.decode(payload, kind))
+            except P.ProtocolError as e:
+                docs = [("rejected", refusal(kind, e, len(payload)), now, 0)]
+            for channel, doc, stamp, _ in docs:
+                self.channels[channel].log(doc, log_time=stamp)
+                self.counts[channel] = self.counts.get(channel, 0) + 1
 
     def close(self) -> dict[str, int]:
         for s in self._subs:

@@ -6,7 +6,9 @@ Channels (JSON messages with JSON schemas, MCAP's well-known encodings):
 shows as an image; `/<vehicle>/observation` carries the rest of each
 observation (pose, range) and shares the depth frame's MCAP `sequence`
 (the observation's seq) and publish time (its stamp); `/<vehicle>/command`, `/control`, `/goal`,
-`/telemetry` and `/bridge` are the decoded messages; `/<vehicle>/rejected`
+`/telemetry` and `/bridge` are the decoded messages; `/<vehicle>/pose`,
+`/path` and `/goal_pose` are the vehicle's pose, the path it flew and its
+goal in Foxglove's own schemas, for the 3D panel; `/<vehicle>/rejected`
 records what failed to decode and why. Floats survive JSON exactly, so a
 replay sees the very numbers the pilot saw.
 
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 import struct
 import threading
 import time
@@ -31,13 +34,20 @@ import numpy as np
 
 from navctl.common.wire import protocol as P
 
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
 RAW_IMAGE_SCHEMA = {
     "type": "object", "title": "foxglove.RawImage",
-    "properties": {"timestamp": {"type": "object", "properties": {"sec": {"type": "integer"},
-                                                                  "nsec": {"type": "integer"}}},
-                   "frame_id": {"type": "string"}, "width": {"type": "integer"}, "height": {"type": "integer"},
-                   "encoding": {"type": "string"}, "step": {"type": "integer"},
+    "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "width": {"type": "integer"},
+                   "height": {"type": "integer"}, "encoding": {"type": "string"}, "step": {"type": "integer"},
                    "data": {"type": "string", "contentEncoding": "base64"}}}
+_XYZ = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_POSE = {"type": "object", "properties": {"position": _XYZ, "orientation": {
+    "type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}}}
+POSE_SCHEMA = {"type": "object", "title": "foxglove.PoseInFrame",
+               "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE}}
+PATH_SCHEMA = {"type": "object", "title": "foxglove.PosesInFrame",
+               "properties": {"timestamp": _TIME, "frame_id": {"type": "string"},
+                              "poses": {"type": "array", "items": _POSE}}}
 CHUNK_BYTES = 64 * 1024   # about five 36x64 observations (MCAP's default, 1 MiB: some 80, 8 s at 10 Hz)
 _JSON_TYPES = {"int": "integer", "float": "number", "str": "string", "bool": "boolean", "dict": "object",
                "np.ndarray": "array"}
@@ -66,6 +76,8 @@ def channels(vehicle: str) -> dict[str, tuple[str, dict[str, Any]]]:
     base = f"/{vehicle}"
     out = {"depth": (f"{base}/depth", RAW_IMAGE_SCHEMA),
            "observation": (f"{base}/observation", _schema(P.Observation, ("depth",))),
+           "pose": (f"{base}/pose", POSE_SCHEMA), "path": (f"{base}/path", PATH_SCHEMA),
+           "goal_pose": (f"{base}/goal_pose", POSE_SCHEMA),
            "rejected": (f"{base}/rejected", {"type": "object", "title": "navctl.Rejected", "properties": {
                "kind": {"type": "string"}, "error": {"type": "string"}, "size": {"type": "integer"}}})}
     for kind in TOPICS[1:]:
@@ -73,18 +85,66 @@ def channels(vehicle: str) -> dict[str, tuple[str, dict[str, Any]]]:
     return out
 
 
-def documents(kind: str, msg: Any) -> list[tuple[str, dict[str, Any], int, int]]:
-    """A decoded vehicle message as (channel kind, JSON document, stamp in ns,
-    sequence): an observation is its depth frame as a `foxglove.RawImage` and
-    the rest of it, sharing its seq and stamp."""
-    stamp = _ns(msg.stamp)
-    if kind != "observation":
-        return [(kind, _jsonable(msg), stamp, getattr(msg, "seq", 0) % 2 ** 32)]
-    h, w = msg.depth.shape
-    image = {"timestamp": {"sec": stamp // 10 ** 9, "nsec": stamp % 10 ** 9}, "frame_id": "camera",
-             "width": w, "height": h, "encoding": "32FC1", "step": 4 * w,
-             "data": base64.b64encode(msg.depth.astype("<f4").tobytes()).decode()}
-    return [("depth", image, stamp, msg.seq), ("observation", _jsonable(msg, ("depth",)), stamp, msg.seq)]
+class Documents:
+    """One vehicle's messages as the documents of its channels, each as
+    (channel kind, JSON document, stamp in ns, sequence): an observation is
+    its depth frame as a `foxglove.RawImage`, the rest of it, and the
+    vehicle's pose; a goal, and a command's goal it steers for, are a pose; and
+    once a second of flight the path flown so far. Foxglove's 3D panel draws
+    the poses and the path in the `world` frame (ENU, metres). Holds the path,
+    so one per recording or live server; a sensor that restarts (its seq
+    counts from 0 again) starts a new path."""
+
+    PATH_EVERY_S = 1.0     # a path document per second of flight, not per frame
+    PATH_STEP_M = 0.25     # a pose on the path per quarter metre flown
+    PATH_POSES = 2000      # the last 500 m
+
+    def __init__(self):
+        self.path: list[dict[str, Any]] = []
+        self.last_seq, self.next_path_ns = -1, 0
+
+    def __call__(self, kind: str, msg: Any) -> list[tuple[str, dict[str, Any], int, int]]:
+        stamp = _ns(msg.stamp)
+        seq = getattr(msg, "seq", 0) % 2 ** 32
+        out = [(kind, _jsonable(msg), stamp, seq)]
+        goal = ((msg.x, msg.y) if kind == "goal" else
+                (msg.goal[0], msg.goal[1]) if kind == "command" and msg.reason != "no-goal" else None)
+        if goal is not None:   # a goal given, or the one a command steers for
+            out.append(("goal_pose", _pose_in_frame(stamp, float(goal[0]), float(goal[1]), 0.0, 0.0), stamp, seq))
+        if kind != "observation":
+            return out
+        h, w = msg.depth.shape
+        image = {"timestamp": _time(stamp), "frame_id": "camera", "width": w, "height": h, "encoding": "32FC1",
+                 "step": 4 * w, "data": base64.b64encode(msg.depth.astype("<f4").tobytes()).decode()}
+        x, y, z = (float(v) for v in msg.position)
+        pose = _pose_in_frame(stamp, x, y, z, float(msg.yaw))
+        out = [("depth", image, stamp, msg.seq), ("observation", _jsonable(msg, ("depth",)), stamp, msg.seq),
+               ("pose", pose, stamp, msg.seq)]
+        if msg.seq < self.last_seq:
+            self.path, self.next_path_ns = [], 0
+        self.last_seq = msg.seq
+        if not self.path or _distance(self.path[-1], pose["pose"]) >= self.PATH_STEP_M:
+            self.path = self.path[-(self.PATH_POSES - 1):] + [pose["pose"]]
+        if stamp >= self.next_path_ns:
+            self.next_path_ns = stamp + int(self.PATH_EVERY_S * 1e9)
+            out.append(("path", {"timestamp": _time(stamp), "frame_id": "world", "poses": list(self.path)},
+                        stamp, msg.seq))
+        return out
+
+
+def _time(ns: int) -> dict[str, int]:
+    return {"sec": ns // 10 ** 9, "nsec": ns % 10 ** 9}
+
+
+def _pose_in_frame(ns: int, x: float, y: float, z: float, yaw: float) -> dict[str, Any]:
+    """A `foxglove.PoseInFrame`: heading `yaw` (rad, ENU) as a quaternion about z."""
+    return {"timestamp": _time(ns), "frame_id": "world",
+            "pose": {"position": {"x": x, "y": y, "z": z},
+                     "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}}
+
+
+def _distance(a: dict[str, Any], b: dict[str, Any]) -> float:
+    return math.dist([a["position"][k] for k in "xyz"], [b["position"][k] for k in "xyz"])
 
 
 def refusal(kind: str, error: Exception, size: int) -> dict[str, Any]:
@@ -106,6 +166,7 @@ class Recorder:
         self.lock = threading.Lock()
         self.counts: dict[str, int] = {}
         self.channels: dict[str, int] = {}
+        self.documents = Documents()
         for kind, (topic, schema) in channels(vehicle).items():
             sid = self.writer.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
             self.channels[kind] = self.writer.register_channel(topic, "json", sid)
@@ -127,7 +188,7 @@ class Recorder:
                 self._write("rejected", refusal(kind, e, len(payload)), now, now)
             return
         with self.lock:
-            for channel, doc, stamp, sequence in documents(kind, msg):
+            for channel, doc, stamp, sequence in self.documents(kind, msg):
                 self._write(channel, doc, now, stamp, sequence)
 
     def close(self) -> dict[str, int]:

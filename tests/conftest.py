@@ -1,8 +1,12 @@
-"""Shared helpers: small real pybullet scenes built from primitives."""
+"""Shared helpers: small real pybullet scenes built from primitives, and a
+check that no process a test starts outlives it."""
 
 from __future__ import annotations
 
 import os
+import signal
+import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -39,3 +43,38 @@ def make_env():
     yield make
     for env in made:
         env.close()
+
+
+def _live_children() -> dict[int, str]:
+    """This process's running children (not zombies, not multiprocessing's
+    resource tracker, which lives as long as the process that started it)."""
+    found = {}
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            pids = (task / "children").read_text().split()
+        except FileNotFoundError:  # a thread that ended
+            continue
+        for pid in pids:
+            try:
+                state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except (FileNotFoundError, ProcessLookupError):
+                continue
+            if state != "Z" and "resource_tracker" not in cmd:
+                found[int(pid)] = cmd.strip()
+    return found
+
+
+@pytest.fixture(autouse=True)
+def no_process_outlives_its_test():
+    """A process a test started and forgot (a `finally` that does not stop
+    it) flies on through the rest of the suite, taking its cores: the test
+    that left it fails, and it is killed."""
+    before = set(_live_children())
+    yield
+    deadline = time.time() + 10  # time for what is stopping to finish
+    while (left := {p: c for p, c in _live_children().items() if p not in before}) and time.time() < deadline:
+        time.sleep(0.2)
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"still running after the test: {left}"

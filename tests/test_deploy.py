@@ -773,3 +773,40 @@ def test_deploy_commands_refuse_bad_arguments(tmp_path):
                         (["sim-vehicle", "--env", "Z", "--vehicle", "v"], "unknown scene")):
         out = subprocess.run([NAVCTL, "deploy", *args], capture_output=True, text=True, timeout=60)
         assert out.returncode == 2 and words in out.stderr, (args, out.stderr)
+
+
+def test_a_flights_pose_path_and_goal_reach_foxglove_in_its_own_schemas():
+    """Beside the navctl messages, Foxglove's 3D panel needs the pose
+    (`foxglove.PoseInFrame`), the path flown (`foxglove.PosesInFrame`) and
+    the goal: the pose per frame with the heading as a quaternion, the path
+    once a second with a pose per quarter metre, begun again when the sensor
+    restarts, and no goal drawn for a pilot that has none."""
+    from navctl.deploy.recorder import Documents, channels
+
+    docs, out = Documents(), []
+    depth = np.full((36, 64), 4.0, np.float32)
+    for k in range(30):   # 10 Hz, 0.1 m a frame along y, heading north (yaw pi/2 in ENU)
+        out += docs("observation", P.Observation(VEHICLE, k, 100.0 + 0.1 * k, depth, 10.0,
+                                                 np.array([0.0, 0.1 * k, 1.5]), math.pi / 2))
+    schemas = {kind: schema["title"] for kind, (_, schema) in channels(VEHICLE).items()}
+    assert schemas["pose"] == schemas["goal_pose"] == "foxglove.PoseInFrame"
+    assert schemas["path"] == "foxglove.PosesInFrame"
+    poses = [d for kind, d, _, _ in out if kind == "pose"]
+    assert len(poses) == 30 and poses[7]["frame_id"] == "world"
+    assert poses[7]["pose"]["position"] == {"x": 0.0, "y": pytest.approx(0.7), "z": 1.5}
+    q = poses[7]["pose"]["orientation"]
+    assert (q["z"], q["w"]) == (pytest.approx(math.sqrt(0.5)), pytest.approx(math.sqrt(0.5)))
+    paths = [(stamp, d["poses"]) for kind, d, stamp, _ in out if kind == "path"]
+    assert [s for s, _ in paths] == [100_000_000_000, 101_000_000_000, 102_000_000_000]   # once a second
+    ys = [p["position"]["y"] for p in paths[-1][1]]
+    assert ys[0] == 0.0 and all(0.25 <= b - a < 0.35 for a, b in zip(ys, ys[1:])) and ys[-1] > 1.7
+    # the sensor restarts: its seq counts from 0 again, and so does the path
+    again = docs("observation", P.Observation(VEHICLE, 0, 200.0, depth, 10.0, np.array([5.0, 5.0, 1.5]), 0.0))
+    assert [d["poses"] for kind, d, _, _ in again if kind == "path"] == [[
+        {"position": {"x": 5.0, "y": 5.0, "z": 1.5}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}]]
+    goal = docs("goal", P.Goal(VEHICLE, 1, 201.0, 3.0, -4.0))
+    assert [d["pose"]["position"] for kind, d, _, _ in goal if kind == "goal_pose"] == [{"x": 3.0, "y": -4.0, "z": 0.0}]
+    command = P.decode(cmd(1, 202.0), "command")
+    none = P.Command(**{**command.__dict__, "hold": True, "reason": "no-goal"})
+    assert "goal_pose" in [k for k, *_ in docs("command", command)]
+    assert "goal_pose" not in [k for k, *_ in docs("command", none)]

@@ -11,6 +11,7 @@ import json
 import os
 import re
 import shlex
+import signal
 import struct
 import subprocess
 import time
@@ -112,20 +113,26 @@ class Shell:
     def start(self, readme_line: str | list[str]) -> subprocess.Popen:
         argv = self.argv(readme_line) if isinstance(readme_line, str) else readme_line
         p = subprocess.Popen(argv, cwd=self.cwd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                             text=True)
+                             text=True, start_new_session=True)  # a group of its own: stop() reaches its children
         self.background.append(p)
         return p
 
     def stop(self) -> None:
+        """Ctrl-C to each command, as a user stops it; then SIGKILL to each
+        one's process group, so nothing it started outlives the test."""
         for p in reversed(self.background):
             if p.poll() is None:
-                p.send_signal(2)
+                p.send_signal(signal.SIGINT)
         for p in self.background:
             try:
                 p.wait(30)
             except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+                pass
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:  # the group is gone: everything in it ended
+                pass
+            p.wait()
 
 
 async def foxglove_client(port: int, seconds: float) -> dict:
@@ -338,10 +345,13 @@ def test_readme_flying(tmp_path):
         assert received["advertised"] == {topic: schema for topic, schema in channels("uav1").values()}
         counts = received["messages"]
         print("foxglove messages received in 4 s:", counts)
-        assert all(counts.get(f"/uav1/{c}", 0) > 0 for c in ("depth", "observation", "command", "telemetry", "bridge"))
+        assert all(counts.get(f"/uav1/{c}", 0) > 0 for c in ("depth", "observation", "command", "telemetry", "bridge",
+                                                              "pose", "path", "goal_pose"))
         depth = received["sample"]["/uav1/depth"]
         assert depth["encoding"] == "32FC1" and (depth["height"], depth["width"]) == (36, 64)
         command = received["sample"]["/uav1/command"]
         assert len(command["attention"]) == 4 and command["goal"] == [1.0, 2.5]
-    finally:    sh.run("navctl export --checkpoint models/htaradrq-B-cpu --onnx policy.onnx")
+    finally:
+        sh.stop()
+    sh.run("navctl export --checkpoint models/htaradrq-B-cpu --onnx policy.onnx")
     assert (tmp_path / "policy.onnx").stat().st_size > 100_000
