@@ -10,6 +10,9 @@
 #                continues)
 #   make test  - the test suite (what .ci/run calls)
 #   make demo  - the quick look: every scene flown by the baselines
+#   make test-containers - build the image and run the compose file with
+#                podman (minutes; needs podman, podman-compose, debootstrap;
+#                PODMAN_BUILD_ARGS for extra `podman build` arguments)
 PYTHON ?= python3
 VENV ?= .venv
 # The CPU build of torch that lies on the build machines; override for a GPU host.
@@ -21,7 +24,7 @@ ACTORS ?= 2
 VARIANT ?= fast
 REPLAY_RATIO ?= 0.25
 
-.PHONY: run test demo venv clean
+.PHONY: run test test-containers demo venv clean
 
 venv: $(STAMP)
 
@@ -44,6 +47,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+
+test-containers: $(STAMP)
+	NAVCTL_PODMAN=1 NAVCTL_PODMAN_BUILD_ARGS="$(PODMAN_BUILD_ARGS)" $(VENV)/bin/python -m pytest -s tests/test_podman.py $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info
