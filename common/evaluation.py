@@ -48,6 +48,8 @@ class EvalResult:
     # episodes and over the last LAST_STEPS steps of the crashed ones (None without one)
     sub_policy_share: list[float] | None = None
     sub_policy_share_before_crash: list[float] | None = None
+    # how often per episode the master hands the flying to another sub-policy (None without one)
+    sub_policy_switches: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -64,6 +66,7 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -
     outcomes, returns, steps, bearings = [], [], [], []
     flown: dict[int, int] = {}
     before_crash: dict[int, int] = {}
+    switches = 0
     n_sub = getattr(policy, "sub_policies", 0)
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
@@ -77,6 +80,7 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -
             done = terminated or truncated
         for sub in subs:
             flown[sub] = flown.get(sub, 0) + 1
+        switches += sum(a != b for a, b in zip(subs, subs[1:]))
         if info["outcome"] == "crash":
             for sub in subs[-LAST_STEPS:]:
                 before_crash[sub] = before_crash.get(sub, 0) + 1
@@ -93,7 +97,8 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -
                       mean_return=float(np.mean(returns)), mean_steps=float(np.mean(steps)),
                       outcomes=outcomes, crash_bearings_deg=bearings,
                       crashes_out_of_view=sum(abs(b) > env.cfg.hfov_deg / 2 for b in bearings),
-                      sub_policy_share=_shares(flown, n_sub), sub_policy_share_before_crash=_shares(before_crash, n_sub))
+                      sub_policy_share=_shares(flown, n_sub), sub_policy_share_before_crash=_shares(before_crash, n_sub),
+                      sub_policy_switches=switches / episodes if flown else None)
 
 
 def _shares(counts: dict[int, int], n: int) -> list[float] | None:
@@ -140,7 +145,8 @@ def summary(doc: dict[str, Any]) -> list[str]:
                 if doc.get("crash_bearings_deg") else "")]
     if doc.get("sub_policy_share"):
         lines.append(f"  steps flown by sub-policy {doc['sub_policy_share']}; in the last {LAST_STEPS} steps of "
-                     f"crashes {doc['sub_policy_share_before_crash'] or '-'}"
+                     f"crashes {doc['sub_policy_share_before_crash'] or '-'}; "
+                     f"{doc.get('sub_policy_switches') or 0:.1f} hand-overs per episode"
                      + (f" (master overruled: sub-policy {doc['sub_policy_alone']} alone)"
                         if doc.get("sub_policy_alone") is not None else ""))
     for row in doc.get("success_by_detour", []):

@@ -67,8 +67,8 @@ def test_loading_a_policy_leaves_the_process_on_one_torch_thread():
 
 def test_eval_shows_how_the_master_shares_the_flying_and_can_be_overruled():
     """`navctl eval` of a hierarchical policy: each sub-policy's share of
-    the steps; `--sub-policy K` flies K alone (the master overruled), which
-    changes the flight; `--by-detour` splits the same episodes by the
+    the steps and how often it hands over; `--sub-policy K` flies K alone
+    (the master overruled, no hand-overs), which changes the flight; `--by-detour` splits the same episodes by the
     shortest path's detour; a policy without a master refuses the overrule."""
     from test_cli import navctl
 
@@ -77,11 +77,13 @@ def test_eval_shows_how_the_master_shares_the_flying_and_can_be_overruled():
     shares = base["sub_policy_share"]
     assert len(shares) == 3 and abs(sum(shares) - 1) < 0.01 and sum(s > 0 for s in shares) >= 2, shares
     assert sum(r["episodes"] for r in base["success_by_detour"]) == 4
+    assert base["sub_policy_switches"] > 0   # two sub-policies or more flew: the master handed over
     assert all(r["detour"][0] >= 1.0 for r in base["success_by_detour"])
     alone = [json.loads(navctl("eval", "-c", model, "--env", "B", "--episodes", "4", "--sub-policy", str(k),
                                "--json").stdout) for k in range(3)]
     for k, doc in enumerate(alone):
         assert doc["sub_policy_share"] == [1.0 if j == k else 0.0 for j in range(3)] and doc["sub_policy_alone"] == k
+        assert doc["sub_policy_switches"] == 0
     assert any(doc["mean_return"] != base["mean_return"] for doc in alone)
     bad = navctl("eval", "-c", model, "--env", "B", "--episodes", "1", "--sub-policy", "3", check=False)
     assert bad.returncode == 2 and "sub-policies 0-2" in bad.stderr
