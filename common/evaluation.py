@@ -58,9 +58,22 @@ class EvalResult:
 EVAL_SEED = 10_000_000  # evaluation episodes never share seeds with training episodes
 
 
-def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -> EvalResult:
+@dataclass
+class Flight:
+    """One episode's path (the env's positions, every physics substep) and
+    which sub-policy flew each step: step i starts at `path[starts[i]]`."""
+
+    path: np.ndarray                 # (n, 2) x, y in m
+    starts: list[int]
+    sub_policies: list[int | None]
+    outcome: str
+
+
+def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0,
+                 flights: list[Flight] | None = None) -> EvalResult:
     """Run `episodes` episodes; episode k is reset with seed `seed + k`, so two
-    policies evaluated with the same seed meet the same starts and goals."""
+    policies evaluated with the same seed meet the same starts and goals.
+    Each episode's `Flight` is appended to `flights` where given."""
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
     outcomes, returns, steps, bearings = [], [], [], []
@@ -71,10 +84,12 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
         policy.reset()
-        total, done, info, subs = 0.0, False, {}, []
+        total, done, info, subs, starts, flown_by = 0.0, False, {}, [], [], []
         while not done:
+            starts.append(len(env.path) - 1)
             obs, reward, terminated, truncated, info = env.step(policy.act(obs))
-            if (sub := getattr(policy, "sub_policy", None)) is not None:
+            flown_by.append(sub := getattr(policy, "sub_policy", None))
+            if sub is not None:
                 subs.append(sub)
             total += reward
             done = terminated or truncated
@@ -85,6 +100,8 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0) -
             for sub in subs[-LAST_STEPS:]:
                 before_crash[sub] = before_crash.get(sub, 0) + 1
         outcomes.append(info["outcome"])
+        if flights is not None:
+            flights.append(Flight(np.array(env.path), starts, flown_by, info["outcome"]))
         if info.get("obstacle_bearing") is not None:
             bearings.append(round(math.degrees(info["obstacle_bearing"]), 1))
         returns.append(total)

@@ -161,6 +161,36 @@ def attention_moment(agent, env, seed: int, moment: str, out: Path) -> str:
     return info["outcome"]
 
 
+def flights_figure(top: np.ndarray, metres_per_px: float, flights: list, out: Path, title: str) -> None:
+    """Evaluation episodes (`navctl.common.evaluation.Flight`) on the scene's
+    top view, each step coloured by the sub-policy that flew it (one colour
+    without a master); crashes end in a black x, arrivals in a dot."""
+    half = len(top) * metres_per_px / 2
+    colours = plt.get_cmap("tab10").colors
+    fig, ax = plt.subplots(figsize=(8, 8.4))
+    ax.imshow(top)
+    counts: dict = {}
+    for f in flights:
+        cols, rows = (f.path[:, 0] + half) / metres_per_px, (half - f.path[:, 1]) / metres_per_px
+        ends = f.starts[1:] + [len(f.path) - 1]
+        for a, b, sub in zip(f.starts, ends, f.sub_policies):
+            ax.plot(cols[a:b + 1], rows[a:b + 1], color=colours[(sub or 0) % 10], linewidth=1.3)
+            counts[sub] = counts.get(sub, 0) + 1
+        marker = {"crash": ("x", "black", 60), "arrival": ("o", "white", 25)}.get(f.outcome, ("s", "grey", 25))
+        ax.scatter(cols[-1], rows[-1], marker=marker[0], c=marker[1], s=marker[2], edgecolors="black", zorder=3)
+    total = sum(counts.values()) or 1
+    for sub in sorted(counts, key=lambda k: -1 if k is None else k):
+        ax.plot([], [], color=colours[(sub or 0) % 10], linewidth=3,
+                label=("policy" if sub is None else f"sub-policy {sub}") + f": {counts[sub] / total:.0%} of the steps")
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    ax.set_title(title, fontsize=10)
+    ax.axis("off")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+
+
 def time_curves_figure(runs: dict[str, list[tuple[float, float]]], target: float, out: Path, title: str) -> None:
     """Success rate against wall-clock minutes, one line per labelled run,
     with the target as a dashed line (`navctl bench time-to-success`)."""

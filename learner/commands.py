@@ -86,6 +86,8 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                                                       "fly this sub-policy alone"),
              by_detour: bool = typer.Option(False, "--by-detour", help="also split success by how far the "
                                             "shortest free path detours from the straight line"),
+             flight_map: Optional[Path] = typer.Option(None, "--map", help="also draw the episodes on the "
+                                                       "scene's top view, coloured by the sub-policy flying (PNG)"),
              as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Evaluate a trained policy: success / collision / timeout rates (Figure 6),
     flight steps of collision episodes (Table II), mean return, the bearing
@@ -93,7 +95,7 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
     shares the flying among the sub-policies."""
     from navctl.common.algorithm import checkpoint
     from navctl.common.algorithm.agent import AgentPolicy
-    from navctl.common.evaluation import run_episodes, success_by_detour
+    from navctl.common.evaluation import Flight, run_episodes, success_by_detour
 
     try:
         agent = checkpoint.load_agent(checkpoint_path, seed=seed)
@@ -106,7 +108,16 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                   + (f"sub-policies 0-{cfg.n_sub_policies - 1}" if cfg.algo.hierarchical else "no master to overrule"))
         agent.overrule = sub_policy
     e = make_env(env, cfg.height, cfg.width, layout_seed)
-    result = run_episodes(e, AgentPolicy(agent), episodes, seed)
+    flights: list[Flight] = []
+    result = run_episodes(e, AgentPolicy(agent), episodes, seed, flights)
+    if flight_map is not None:
+        from navctl.common.figures import flights_figure
+
+        top, mpp = e.world.top_view(768)
+        flights_figure(top, mpp, flights, flight_map,
+                       f"{cfg.algo.name} on {e.scene.key}: {episodes} episodes from seed {seed}, success "
+                       f"{result.success_rate:.0%}" + (f", {result.sub_policy_switches:.1f} hand-overs per episode"
+                                                       if result.sub_policy_switches is not None else ""))
     doc = {"checkpoint": str(checkpoint.resolve(checkpoint_path)), "algo": cfg.algo.name, "env": e.scene.key,
            "seed": seed, "layout_seed": layout_seed, "sub_policy_alone": sub_policy, **result.to_dict()}
     if by_detour:

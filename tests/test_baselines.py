@@ -27,9 +27,15 @@ def test_greedy_succeeds_without_obstacles(make_env):
     assert result.success_rate >= 0.9
 
 
-def test_run_episodes_counts_outcomes(make_env):
+def test_run_episodes_counts_outcomes_and_keeps_each_flight(make_env):
     env = make_env("A")
-    result = run_episodes(env, make_baseline("random", env, seed=1), 8, seed=0)
+    flights = []
+    result = run_episodes(env, make_baseline("random", env, seed=1), 8, seed=0, flights=flights)
+    assert [f.outcome for f in flights] == result.outcomes
+    for f in flights:   # the path from the start, a step's first point each, no master here
+        assert f.starts[0] == 0 and f.starts == sorted(set(f.starts)) and f.starts[-1] < len(f.path) - 1
+        assert f.sub_policies == [None] * len(f.starts) and f.path.shape[1] == 2
+    assert np.array_equal(flights[-1].path, np.array(env.path))
     assert result.episodes == len(result.outcomes) == 8
     rates = result.success_rate + result.collision_rate + result.timeout_rate
     assert rates == pytest.approx(1.0)

@@ -65,15 +65,18 @@ def test_loading_a_policy_leaves_the_process_on_one_torch_thread():
     assert out.stdout.split()[-1] == "1"
 
 
-def test_eval_shows_how_the_master_shares_the_flying_and_can_be_overruled():
+def test_eval_shows_how_the_master_shares_the_flying_and_can_be_overruled(tmp_path):
     """`navctl eval` of a hierarchical policy: each sub-policy's share of
     the steps and how often it hands over; `--sub-policy K` flies K alone
     (the master overruled, no hand-overs), which changes the flight; `--by-detour` splits the same episodes by the
-    shortest path's detour; a policy without a master refuses the overrule."""
+    shortest path's detour, `--map` draws them; a policy without a master
+    refuses the overrule."""
     from test_cli import navctl
 
     model = str(MODELS / "htaradrq-B-cpu")
-    base = json.loads(navctl("eval", "-c", model, "--env", "B", "--episodes", "4", "--by-detour", "--json").stdout)
+    base = json.loads(navctl("eval", "-c", model, "--env", "B", "--episodes", "4", "--by-detour", "--json",
+                             "--map", str(tmp_path / "map.png")).stdout)
+    assert (tmp_path / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     shares = base["sub_policy_share"]
     assert len(shares) == 3 and abs(sum(shares) - 1) < 0.01 and sum(s > 0 for s in shares) >= 2, shares
     assert sum(r["episodes"] for r in base["success_by_detour"]) == 4
