@@ -266,6 +266,7 @@ def bench_time_to_success(workdir: Path = typer.Option(..., "--workdir", help="a
                           eval_every: int = typer.Option(1000, min=100, help="env steps between evaluations "
                                                          "(the main job's 5,000 gives one point in 10 minutes)"),
                           eval_episodes: int = typer.Option(40, min=1, max=1000),
+                          seed: int = typer.Option(0, help="the training run's seed"),
                           sets: list[str] = SetOpt,
                           label: Optional[str] = typer.Option(None, help="this run's name in the figure"),
                           compare: list[Path] = typer.Option([], "--compare", help="earlier results (JSON) drawn "
@@ -287,7 +288,7 @@ def bench_time_to_success(workdir: Path = typer.Option(..., "--workdir", help="a
         except (OSError, ValueError, KeyError, TypeError) as e:
             fail(f"--compare {path}: not a time-to-success result ({e})")
     train_args = ("--algo", "htaradrq", "--preset", "cpu", "--variant", variant, "--actors", str(actors),
-                  "--set", f"eval_every={eval_every}", "--set", f"eval_episodes={eval_episodes}",
+                  "--seed", str(seed), "--set", f"eval_every={eval_every}", "--set", f"eval_episodes={eval_episodes}",
                   *[a for item in sets for a in ("--set", item)])
     try:
         report = time_to_success(workdir, env, target, minutes, train_args, progress(as_json))

@@ -19,13 +19,14 @@ def test_time_to_success_stops_at_the_target_and_draws_the_curve(tmp_path):
     # a target of 0 is met by the first evaluation: the run must stop there, cleanly
     proc = navctl("bench", "time-to-success", "--workdir", str(out), "--env", "open", "--target", "0",
                   "--minutes", "4", "--eval-every", "200", "--eval-episodes", "2", "--actors", "1",
-                  "--set", "seed_steps=100", *TINY_SETS, "--label", "tiny", "--out", str(result), "--png", str(png))
+                  "--seed", "3", "--set", "seed_steps=100", *TINY_SETS, "--label", "tiny", "--out", str(result), "--png", str(png))
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads(result.read_text())
     assert len(doc["curve"]) >= 1 and all(p["seconds"] > 0 for p in doc["curve"])
     assert doc["time_to_target_s"] == doc["curve"][0]["seconds"] and doc["wall_s"] < 4 * 60
     assert "0% on open after" in proc.stdout
     assert doc["exit_code"] == 0 and (out / "run" / "checkpoints" / "latest").is_file()   # stopped cleanly
+    assert json.loads((out / "run" / "run.json").read_text())["seed"] == 3 and "3" in doc["command"]
     assert png.read_bytes()[:4] == b"\x89PNG"
     again = navctl("bench", "time-to-success", "--workdir", str(out), "--minutes", "1")
     assert again.returncode == 2 and "exists" in again.stderr
