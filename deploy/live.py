@@ -1,9 +1,10 @@
 """`navctl deploy foxglove`: one vehicle's bus live on a Foxglove WebSocket
 server (foxglove-sdk), under exactly the channels and JSON schemas the
-flight recorder writes (navctl.deploy.recorder.channels / documents), so
+flight recorder writes (navctl.deploy.recorder.channels / Documents), so
 Foxglove opens a live flight as it opens a recording: the depth camera as a
-`foxglove.RawImage`, pose, path and goal for the 3D panel, the pilot's commands with sub-policy and
-attention, telemetry, bridge state, and what failed to decode."""
+`foxglove.RawImage`, pose, path and goal for the 3D panel, the pilot's
+commands with sub-policy and attention, telemetry, bridge state, and what
+failed to decode."""
 
 from __future__ import annotations
 

@@ -26,6 +26,7 @@ import math
 import struct
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
@@ -100,19 +101,22 @@ class Documents:
     PATH_POSES = 2000      # the last 500 m
 
     def __init__(self):
-        self.path: list[dict[str, Any]] = []
+        self.path: deque[dict[str, Any]] = deque(maxlen=self.PATH_POSES)
         self.last_seq, self.next_path_ns = -1, 0
 
     def __call__(self, kind: str, msg: Any) -> list[tuple[str, dict[str, Any], int, int]]:
         stamp = _ns(msg.stamp)
+        if kind == "observation":
+            return self._observation(msg, stamp)
         seq = getattr(msg, "seq", 0) % 2 ** 32
         out = [(kind, _jsonable(msg), stamp, seq)]
         goal = ((msg.x, msg.y) if kind == "goal" else
                 (msg.goal[0], msg.goal[1]) if kind == "command" and msg.reason != "no-goal" else None)
         if goal is not None:   # a goal given, or the one a command steers for
             out.append(("goal_pose", _pose_in_frame(stamp, float(goal[0]), float(goal[1]), 0.0, 0.0), stamp, seq))
-        if kind != "observation":
-            return out
+        return out
+
+    def _observation(self, msg: P.Observation, stamp: int) -> list[tuple[str, dict[str, Any], int, int]]:
         h, w = msg.depth.shape
         image = {"timestamp": _time(stamp), "frame_id": "camera", "width": w, "height": h, "encoding": "32FC1",
                  "step": 4 * w, "data": base64.b64encode(msg.depth.astype("<f4").tobytes()).decode()}
@@ -121,10 +125,11 @@ class Documents:
         out = [("depth", image, stamp, msg.seq), ("observation", _jsonable(msg, ("depth",)), stamp, msg.seq),
                ("pose", pose, stamp, msg.seq)]
         if msg.seq < self.last_seq:
-            self.path, self.next_path_ns = [], 0
+            self.path.clear()
+            self.next_path_ns = 0
         self.last_seq = msg.seq
         if not self.path or _distance(self.path[-1], pose["pose"]) >= self.PATH_STEP_M:
-            self.path = self.path[-(self.PATH_POSES - 1):] + [pose["pose"]]
+            self.path.append(pose["pose"])
         if stamp >= self.next_path_ns:
             self.next_path_ns = stamp + int(self.PATH_EVERY_S * 1e9)
             out.append(("path", {"timestamp": _time(stamp), "frame_id": "world", "poses": list(self.path)},

@@ -108,9 +108,9 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                   + (f"sub-policies 0-{cfg.n_sub_policies - 1}" if cfg.algo.hierarchical else "no master to overrule"))
         agent.overrule = sub_policy
     e = make_env(env, cfg.height, cfg.width, layout_seed)
-    flights: list[Flight] = []
+    flights: list[Flight] | None = [] if flight_map is not None else None   # kept only to be drawn
     result = run_episodes(e, AgentPolicy(agent), episodes, seed, flights)
-    if flight_map is not None:
+    if flights is not None:
         from navctl.common.figures import flights_figure
 
         top, mpp = e.world.top_view(768)

@@ -68,9 +68,9 @@ def test_loading_a_policy_leaves_the_process_on_one_torch_thread():
 def test_eval_shows_how_the_master_shares_the_flying_and_can_be_overruled(tmp_path):
     """`navctl eval` of a hierarchical policy: each sub-policy's share of
     the steps and how often it hands over; `--sub-policy K` flies K alone
-    (the master overruled, no hand-overs), which changes the flight; `--by-detour` splits the same episodes by the
-    shortest path's detour, `--map` draws them; a policy without a master
-    refuses the overrule."""
+    (the master overruled, no hand-overs), which changes the flight;
+    `--by-detour` splits the same episodes by the shortest path's detour,
+    `--map` draws them; a policy without a master refuses the overrule."""
     from test_cli import navctl
 
     model = str(MODELS / "htaradrq-B-cpu")
