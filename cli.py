@@ -42,7 +42,7 @@ FACES = [
     (app, "demo", sim.demo), (learner_app, "up", learner.learner_up), (app, "actors", actors.actors_cmd),
     (app, "eval", learner.eval_cmd), (app, "export", deploy.export), (app, "models", deploy.models_cmd),
     (plot_app, "curves", learner.plot_curves), (plot_app, "bars", learner.plot_bars),
-    (plot_app, "attention", learner.plot_attention), (app, "router", wire.router),
+    (plot_app, "attention", learner.plot_attention), (plot_app, "hierarchy", learner.plot_hierarchy), (app, "router", wire.router),
     (app, "zenoh-config", wire.zenoh_config_cmd), (app, "status", wire.status), (bench_app, "env", sim.bench_env),
     (bench_app, "learner", learner.bench_learner), (bench_app, "time-to-success", learner.bench_time_to_success),
     (bench_app, "gpu", learner.bench_gpu), (bench_app, "deploy", deploy.bench_deploy),

@@ -209,3 +209,62 @@ def time_curves_figure(runs: dict[str, list[tuple[float, float]]], target: float
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
+
+
+def hierarchy_figure(history, out: Path, title: str) -> None:
+    """How a hierarchical run's master shared out the flying over training
+    (`navctl.learner.metrics.HierarchyHistory`): evaluation success and
+    hand-overs; each sub-policy's share of the evaluation steps (dashed: of
+    the last steps before crashes); its share of the transitions flown in
+    training, beside the master's epsilon; the master's mean Q and loss."""
+    colours = plt.get_cmap("tab10").colors
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharex=True)
+    (success, flown), (data, master) = axes
+    ev = history.evals
+    steps = [e["step"] for e in ev]
+    success.plot(steps, [100 * e["success_rate"] for e in ev], marker="o", color="black", label="success")
+    success.set_ylabel("evaluation success (%)")
+    success.set_ylim(0, 100)
+    hand = success.twinx()
+    hand.plot(steps, [e.get("sub_policy_switches") for e in ev], marker=".", color="tab:red", label="hand-overs")
+    hand.set_ylabel("hand-overs per episode", color="tab:red")
+    success.set_title("evaluations")
+
+    def per_sub(ax, points: list[tuple[int, list[float] | None]], **style) -> None:
+        points = [(s, v) for s, v in points if v]
+        for k in range(max((len(v) for _, v in points), default=0)):
+            ax.plot([s for s, _ in points], [100 * v[k] for _, v in points], color=colours[k % 10],
+                    label=f"sub-policy {k}" if not style else None, **style)
+
+    per_sub(flown, [(e["step"], e.get("sub_policy_share")) for e in ev])
+    per_sub(flown, [(e["step"], e.get("sub_policy_share_before_crash")) for e in ev], ls="--", lw=1)
+    flown.set_ylabel("% of evaluation steps")
+    flown.set_title("who flies the evaluations (dashed: last steps before a crash)")
+    tr = history.train
+    per_sub(data, [(t["step"], t["data_share"]) for t in tr])
+    eps = [(t["step"], t["epsilon"]) for t in tr if t.get("epsilon") is not None]
+    if eps:
+        data.plot(*zip(*[(s, 100 * e) for s, e in eps]), color="grey", ls=":", label="master epsilon")
+    data.set_ylabel("% of transitions flown so far")
+    data.set_title("who flies the training")
+    q = [(t["step"], t["master_q"], t["master_loss"]) for t in tr if t.get("master_q") is not None]
+    if q:
+        s, qs, loss = zip(*q)
+        master.plot(s, qs, color="tab:blue", label="mean Q")
+        lax = master.twinx()
+        lax.plot(s, loss, color="tab:orange", lw=1)
+        lax.set_ylabel("TD loss", color="tab:orange")
+    master.set_ylabel("master mean Q", color="tab:blue")
+    master.set_title("the master's value estimates")
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("env steps")
+    for ax in (flown, data):
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)

@@ -180,6 +180,29 @@ def plot_bars(evals: list[Path] = typer.Argument(..., help="JSON files of navctl
     typer.echo(f"wrote {out}")
 
 
+def plot_hierarchy(run: Path = typer.Argument(..., help="a hierarchical run's folder (its metrics.jsonl)"),
+                   out: Path = typer.Option(Path("hierarchy.png"), "--out", "-o"),
+                   env: Optional[str] = typer.Option(None, "--env", "-e", help="the scene's evaluations, where "
+                                                     "the run evaluates on several (default: its first)")) -> None:
+    """How the master shared out the flying over training: evaluation success
+    and hand-overs per episode, each sub-policy's share of the evaluation
+    steps (and of the last steps before crashes) and of the transitions
+    flown in training, the master's mean Q-value and TD loss."""
+    from navctl.common.figures import hierarchy_figure
+    from navctl.learner.metrics import hierarchy_history
+
+    try:
+        history = hierarchy_history(run, env)
+    except ValueError as e:
+        fail(str(e))
+    if not history.evals and not history.train:
+        fail(f"{run} has no train or eval records yet")
+    for line in history.summary():
+        typer.echo(line)
+    hierarchy_figure(history, out, f"{run.name}: the master's choices on {history.env}")
+    typer.echo(f"wrote {out}")
+
+
 def plot_attention(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c"), env: str = EnvOpt,
                    out: Path = typer.Option(Path("attention.png"), "--out", "-o"), seed: int = SeedOpt,
                    moment: str = typer.Option("turn", help="straight (smallest yaw rate), turn (largest) "

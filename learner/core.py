@@ -67,13 +67,34 @@ class HTARADrQ:
         t = max(0, self.counters.env_steps - cfg.seed_steps) / max(1, cfg.eps_decay_steps)
         return cfg.eps_start + (cfg.eps_end - cfg.eps_start) * min(1.0, t)
 
+    def data_shares(self) -> dict[str, list[int]]:
+        """For a train record: the transitions each sub-policy has flown (its
+        ring's count), so a run shows how its master shared out the data."""
+        return {"sub_transitions": [ring.added for ring in self.replay.sub]} if self.master is not None else {}
+
+    def sub_for_update(self, flew: int) -> int:
+        """The sub-policy an env step's update goes to in the serial loop: the
+        one that flew it (Algorithm 1), or with `shared_sub_replay` the one
+        with the fewest updates, so each gets an M-th of them."""
+        return int(np.argmin(self.counters.sub_updates)) if self.cfg.shared_sub_replay else flew
+
+    def update_order(self, inserted: np.ndarray, done: np.ndarray) -> np.ndarray:
+        """The distributed trainer's sub-policies, furthest behind first:
+        each owes `replay_ratio` updates per transition it flew (`inserted`),
+        or with `shared_sub_replay` per M-th of all transitions; `done` are
+        the updates made against them."""
+        owed = np.full(len(inserted), np.sum(inserted) / len(inserted)) if self.cfg.shared_sub_replay \
+            else np.asarray(inserted, float)
+        return np.argsort(-(owed * self.cfg.replay_ratio - done))
+
     def update_sub(self, k: int) -> dict[str, float] | None:
-        """One update of sub-policy k from its own ring (None until it holds a batch)."""
-        ring = self.replay.sub[k]
+        """One update of sub-policy k from its own ring, or from every
+        sub-policy's with `shared_sub_replay` (None until it holds a batch)."""
+        rings = self.replay.sub if self.cfg.shared_sub_replay else self.replay.sub[k]
         with self.lock:
-            if not self.replay.ready(ring, self.cfg.batch_size):
+            if not self.replay.ready(rings, self.cfg.batch_size):
                 return None
-            batch = self.replay.sample(ring, self.cfg.batch_size, self.rng, self.device)
+            batch = self.replay.sample(rings, self.cfg.batch_size, self.rng, self.device)
         out = self._guarded(lambda: self.subs[k].update(batch, self.gen), f"sub-policy {k}")
         if out is not None:
             self.counters.sub_updates[k] += 1

@@ -8,6 +8,7 @@ import json
 import time
 import warnings
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Callable
 
@@ -130,6 +131,12 @@ class Metrics:
 def _evals(run: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """A run's `run.json` and its eval records, each with the scene it was
     flown on (records before scenes were written are the run's own env)."""
+    meta, records = _records(run)
+    return meta, [{"env": meta.get("env"), **r} for r in records if r.get("kind") == "eval"]
+
+
+def _records(run: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """A run's `run.json` and every record of its `metrics.jsonl`."""
     meta_file, metrics_file = Path(run) / runfolder.META, Path(run) / runfolder.METRICS
     if not meta_file.is_file() or not metrics_file.is_file():
         raise ValueError(f"{run} is not a training run (no run.json / metrics.jsonl)")
@@ -148,8 +155,8 @@ def _evals(run: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
             torn += 1
     if torn:   # one record lost is better than a run's whole curve
         warnings.warn(f"{metrics_file}: skipped {torn} line(s) that are no JSON record (a write cut short "
-                      f"by a kill?)", stacklevel=2)
-    return meta, [{"env": meta.get("env"), **r} for r in records if r.get("kind") == "eval"]
+                      f"by a kill?)", stacklevel=3)
+    return meta, records
 
 
 def eval_curve(run: Path, metric: str = "success_rate", env: str | None = None
@@ -173,3 +180,60 @@ def evaluated_boundaries(run: Path, every: int) -> dict[str, int]:
     for r in records:
         last[r["env"]] = max(last.get(r["env"], -1), r["step"] // every)
     return last
+
+
+@dataclass
+class HierarchyHistory:
+    """How a hierarchical run's master shared out the flying over training
+    (`navctl plot hierarchy`): per evaluation, success, each sub-policy's
+    share of the steps (all, and the last steps before crashes) and the
+    hand-overs per episode; per train record, each sub-policy's share of
+    the transitions flown so far and the master's mean Q-value and loss."""
+
+    env: str
+    evals: list[dict[str, Any]]     # step, success_rate, sub_policy_share, ..._before_crash, sub_policy_switches
+    train: list[dict[str, Any]]     # step, data_share, master_q, master_loss, epsilon
+
+    def summary(self) -> list[str]:
+        """The lines a person reads before the figure."""
+        lines = []
+        if self.evals:
+            e = self.evals[-1]
+            lines.append(f"last evaluation (step {e['step']}): success {e['success_rate']:.0%}, steps flown by "
+                         f"sub-policy {e.get('sub_policy_share')}, last steps of crashes "
+                         f"{e.get('sub_policy_share_before_crash') or '-'}, hand-overs per episode "
+                         + ("-" if e.get("sub_policy_switches") is None else f"{e['sub_policy_switches']:.1f}"))
+        shares = [t for t in self.train if t.get("data_share")]
+        if shares:
+            t = shares[-1]
+            lines.append(f"transitions flown by each sub-policy at step {t['step']}: "
+                         f"{[round(x, 3) for x in t['data_share']]}")
+        q = [t for t in self.train if t.get("master_q") is not None]
+        if q:
+            lines.append(f"master mean Q {q[0]['master_q']:+.2f} at step {q[0]['step']}, "
+                         f"{q[-1]['master_q']:+.2f} at step {q[-1]['step']}")
+        return lines
+
+
+def hierarchy_history(run: Path, env: str | None = None) -> HierarchyHistory:
+    """A run's `HierarchyHistory` (on scene `env` where it evaluates on
+    several); ValueError for a folder that is no run of a hierarchical
+    algorithm."""
+    meta, records = _records(run)
+    try:
+        hierarchical = json.loads((Path(run) / runfolder.CONFIG).read_text())["algo"]["hierarchical"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{run}: no readable {runfolder.CONFIG} ({e})") from None
+    if not hierarchical:
+        raise ValueError(f"{run} trained {meta.get('algo')}, which has no master")
+    scene = env or str(meta.get("env", "")).split(",")[0]
+    evals = [r for r in records if r.get("kind") == "eval" and r.get("env", scene) == scene]
+    train = []
+    for r in records:
+        if r.get("kind") != "train":
+            continue
+        flown = r.get("sub_transitions")
+        total = sum(flown) if isinstance(flown, list) else 0
+        train.append({"step": r["step"], "data_share": [n / total for n in flown] if total else None,
+                      **{k: r.get(k) for k in ("master_q", "master_loss", "epsilon")}})
+    return HierarchyHistory(scene, evals, train)

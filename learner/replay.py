@@ -183,19 +183,25 @@ class Replay:
         assert self.master is not None
         self.master.add(obs, choice, reward, next_obs, terminated, truncated, self._oldest(obs), steps)
 
-    def ready(self, ring: TransitionRing, batch: int) -> bool:
-        return int(self._valid(ring).sum()) >= batch
+    def ready(self, rings: TransitionRing | list[TransitionRing], batch: int) -> bool:
+        return sum(int(self._valid(r).sum()) for r in _listed(rings)) >= batch
 
     def _valid(self, ring: TransitionRing) -> np.ndarray:
         return self.store.retained(ring.oldest[: len(ring)])
 
-    def sample(self, ring: TransitionRing, batch: int, rng: np.random.Generator,
+    def sample(self, rings: TransitionRing | list[TransitionRing], batch: int, rng: np.random.Generator,
                device: torch.device | str = "cpu") -> Batch:
-        """Uniform over the ring's transitions whose frames are still stored."""
-        valid = np.flatnonzero(self._valid(ring))
-        if len(valid) < batch:
-            raise ValueError(f"replay holds {len(valid)} usable transitions, fewer than a batch of {batch}")
-        j = rng.choice(valid, batch)
+        """Uniform over the transitions of one ring, or of several together,
+        whose frames are still stored."""
+        rings = _listed(rings)
+        valid = [np.flatnonzero(self._valid(r)) for r in rings]
+        usable = sum(len(v) for v in valid)
+        if usable < batch:
+            raise ValueError(f"replay holds {usable} usable transitions, fewer than a batch of {batch}")
+        if len(rings) == 1:
+            ring, j = rings[0], rng.choice(valid[0], batch)
+        else:
+            ring, j = _concatenated(rings, valid), rng.choice(usable, batch)
         f, s = self.store.windows(ring.obs[j], self.frames)
         nf, ns = self.store.windows(ring.next_obs[j], self.frames)
 
@@ -251,6 +257,19 @@ class Replay:
                 f"{len(self.sub)} sub ring(s) of {self.sub[0].capacity}"
                 + (f", master ring of {self.master.capacity}" if self.master else "")
                 + f": {mb:.0f} MiB allocated, {bytes_per_transition(*frame):.0f} B per transition")
+
+
+def _listed(rings: TransitionRing | list[TransitionRing]) -> list[TransitionRing]:
+    return [rings] if isinstance(rings, TransitionRing) else list(rings)
+
+
+def _concatenated(rings: list[TransitionRing], valid: list[np.ndarray]) -> TransitionRing:
+    """One ring (not stored, not saved) of the `valid` transitions of `rings`, in order."""
+    union = TransitionRing(0, discrete=rings[0].action.dtype == np.int64)
+    for name in TransitionRing._ARRAYS:
+        setattr(union, name, np.concatenate([getattr(r, name)[v] for r, v in zip(rings, valid)]))
+    union.capacity = union.added = len(union.obs)
+    return union
 
 
 def bytes_per_transition(height: int, width: int) -> float:

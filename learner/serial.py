@@ -57,7 +57,7 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
         return ("random" if c.env_steps < cfg.seed_steps else "explore"), algo.epsilon()
 
     def progress() -> None:
-        metrics.progress(c.env_steps, c.episodes, sum(c.sub_updates), algo.epsilon())
+        metrics.progress(c.env_steps, c.episodes, sum(c.sub_updates), algo.epsilon(), algo.data_shares())
 
     credit = state.get("update_credit", 0.0)  # updates owed, `replay_ratio` more after each step
 
@@ -69,7 +69,7 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
             credit += cfg.replay_ratio
             while credit >= 1.0:
                 credit -= 1.0
-                metrics.add_update(algo.update_sub(d.sub_policy))
+                metrics.add_update(algo.update_sub(algo.sub_for_update(d.sub_policy)))
         if c.env_steps >= next_eval:
             next_eval += cfg.eval_every
             metrics.eval(c.env_steps, evaluate(algo, eval_env, cfg.eval_episodes))

@@ -16,8 +16,8 @@ Threads, and why each exists:
   its refusal and goes on.
 - The trainer runs the HTARADrQ updates of navctl.learner.core: one update of
   the sub-policy furthest behind its share of the inserted transitions
-  (serial Algorithm 1 updates the one that acted, which comes to the same
-  proportion), 30 master updates per finished episode, and it publishes
+  (`HTARADrQ.update_order`; serial Algorithm 1 updates the one that acted,
+  which comes to the same proportion), 30 master updates per finished episode, and it publishes
   weights every `publish_every` updates. Checkpoints are written by this
   thread too, between two updates, so they never hold a torn optimiser step.
   Updates with a non-finite loss are skipped (navctl.learner.core); weights
@@ -232,8 +232,7 @@ class Learner:
             did = False
             if self.limiter.may_update(*self._since_start()):
                 done = np.array(c.sub_updates) - self.start_sub
-                deficit = np.array(self.ingest.per_sub) * cfg.replay_ratio - done
-                for k in np.argsort(-deficit):
+                for k in algo.update_order(np.array(self.ingest.per_sub), done):
                     if algo.update_sub(int(k)) is not None:
                         did = True
                         break
@@ -311,7 +310,7 @@ class Learner:
             ended = self.ingest.take_finished()
             ing = self.ingest.counts
             counts = {"duplicates": ing.duplicate, "orphaned": ing.orphaned, "partial_episodes": ing.partial_episodes,
-                      "skipped_updates": self.algo.skipped}
+                      "skipped_updates": self.algo.skipped, **self.algo.data_shares()}
         for e in ended:
             metrics.episode(self.start_steps + e.transition, self.start_episodes + e.episode, e.ret, e.outcome,
                             e.length, actor=e.actor)

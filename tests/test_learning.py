@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import math
 import re
 
@@ -308,3 +307,46 @@ def test_the_fast_variants_estimates_are_k_head_pairs_on_the_target_trunk():
     assert not torch.allclose(got, b.reward + cfg.gamma * sum(own) / 3)   # not the paper's K trunks
     with pytest.raises(ValueError, match="unknown variant"):
         preset("cpu", "htaradrq", "turbo")
+
+
+def _filled(cfg, flown_by: list[int]) -> HTARADrQ:
+    """A learner whose replay holds one episode per entry of `flown_by`,
+    each flown by that sub-policy, with its index as every reward."""
+    algo = HTARADrQ(cfg, seed=0)
+    for ep, k in enumerate(flown_by):
+        prev = None
+        for t in range(4):
+            idx = algo.replay.add_obs(np.full((cfg.height, cfg.width), t, np.uint8), np.zeros(3, np.float32), prev)
+            if prev is not None:
+                algo.replay.add_sub(k, prev, np.array([0.0]), float(k), idx, terminated=t == 3, truncated=False)
+            prev = idx
+    return algo
+
+
+def test_a_shared_sub_replay_gives_every_sub_policy_every_transition():
+    """The paper: sub-policy k learns only from its own ring; with
+    `shared_sub_replay` it samples the union of all rings, in proportion."""
+    flown = [1] * 30 + [2] * 10          # sub-policy 0 never flew
+    own = _filled(tiny("htaradrq"), flown)
+    assert own.update_sub(0) is None and own.update_sub(1) is not None
+    shared = _filled(tiny("htaradrq", shared_sub_replay=True), flown)
+    assert shared.update_sub(0) is not None
+    rng = np.random.default_rng(0)
+    rewards = np.concatenate([shared.replay.sample(shared.replay.sub, 100, rng).reward.numpy().ravel()
+                              for _ in range(40)])
+    assert set(rewards) == {1.0, 2.0} and abs((rewards == 1.0).mean() - 0.75) < 0.03
+    ring = own.replay.sub[1]   # one ring alone, listed or not: the same draws as before
+    a = own.replay.sample(ring, 16, np.random.default_rng(5))
+    b = own.replay.sample([ring], 16, np.random.default_rng(5))
+    assert torch.equal(a.frames, b.frames) and torch.equal(a.reward, b.reward)
+
+
+def test_a_shared_sub_replay_shares_the_updates_out_evenly():
+    """Owed updates follow each sub-policy's flying (paper), or the total's
+    M-th (shared): the distributed trainer's order and the serial loop's pick."""
+    own, shared = HTARADrQ(tiny("htaradrq")), HTARADrQ(tiny("htaradrq", shared_sub_replay=True))
+    inserted, done = np.array([90, 10, 0]), np.array([60, 9, 0])
+    assert list(own.update_order(inserted, done)) == [0, 1, 2]
+    assert list(shared.update_order(inserted, done)) == [2, 1, 0]
+    shared.counters.sub_updates = [4, 2, 3]
+    assert own.sub_for_update(0) == 0 and shared.sub_for_update(0) == 1

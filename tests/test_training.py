@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -200,13 +201,21 @@ def test_train_and_eval_from_the_command_line(tmp_path):
     assert navctl("env", "rollout", "--env", "open", "--episodes", "2", "--height", "16", "--width", "24",
                   "--out", str(greedy)).returncode == 0
     for args in (("curves", str(run), "--baseline", str(greedy)), ("bars", str(tmp_path / "eval.json"), str(greedy)),
-                 ("attention", "--checkpoint", str(run), "--env", "open")):
+                 ("attention", "--checkpoint", str(run), "--env", "open"), ("hierarchy", str(run))):
         png = tmp_path / f"{args[0]}.png"
         proc = navctl("plot", *args, "--out", str(png))
         assert proc.returncode == 0, proc.stderr
         assert png.read_bytes()[:4] == b"\x89PNG"
+    assert "last evaluation (step 100): success" in proc.stdout and "hand-overs per episode" in proc.stdout
+    assert re.search(r"transitions flown by each sub-policy at step 1\d\d: \[", proc.stdout), proc.stdout
+    assert "master mean Q" in proc.stdout
     proc = navctl("plot", "curves", str(tmp_path), "--out", str(tmp_path / "x.png"))
     assert proc.returncode == 2 and "not a training run" in proc.stderr
+    flat = tmp_path / "flat"   # a run without a master has no hierarchy to draw
+    runfolder.create(flat, quick("drq"), "open", 0, "serial")
+    (flat / runfolder.METRICS).touch()
+    proc = navctl("plot", "hierarchy", str(flat), "--out", str(tmp_path / "y.png"))
+    assert proc.returncode == 2 and "trained drq, which has no master" in proc.stderr
 
 
 @pytest.mark.parametrize("algo,steps", [("sac", 1500), ("htaradrq", 2000)])
@@ -373,3 +382,17 @@ def test_replay_ratio_is_kept_on_resume_and_refused_out_of_range(tmp_path):
     for bad in ("0", "-1", "nan", "inf", "1e9"):
         proc = navctl("train", "--serial", "--resume", "--out", str(run), "--set", f"replay_ratio={bad}")
         assert proc.returncode == 2 and "replay_ratio must be" in proc.stderr, (bad, proc.stderr)
+
+
+def test_train_records_show_who_flew_and_a_shared_replay_balances_the_updates(tmp_path):
+    """Every train record of a hierarchical run counts the transitions each
+    sub-policy flew; with `shared_sub_replay` the sub-policies' updates stay
+    within one of each other, whoever flew."""
+    algo = train_serial(quick("htaradrq", shared_sub_replay=True), "open", tmp_path / "h", seed=0, log=quiet)
+    updates = algo.counters.sub_updates
+    assert max(updates) - min(updates) <= 1 and sum(updates) == algo.counters.env_steps - 80
+    flown = [ring.added for ring in algo.replay.sub]
+    assert sum(flown) == algo.counters.env_steps and len(set(flown)) > 1   # the master did not share evenly
+    records = [json.loads(x) for x in (tmp_path / "h" / "metrics.jsonl").read_text().splitlines()]
+    train = [r for r in records if r["kind"] == "train"]
+    assert train[-1]["sub_transitions"] == flown

@@ -168,6 +168,10 @@ class TrainConfig:
     n_sub_policies: int = 3              # M
     sub_steps: int = 5                   # N: env steps per master decision
     master_updates: int = 30             # master updates at each episode end
+    # every sub-policy samples the transitions all of them flew, its updates one M-th of the run's:
+    # SAC is off-policy, and the paper's own rings leave each about a third of the data
+    # (docs/results.md, "How the hierarchy splits the data")
+    shared_sub_replay: bool = False
     master_gamma_n: bool = False         # bootstrap Eq. 10 with gamma**N instead of gamma (paper)
     master_target_every: int = 100       # master updates between hard target copies
     eps_start: float = 1.0               # master epsilon-greedy schedule after the seed phase
