@@ -9,7 +9,7 @@ from navctl.common.evaluation import run_episodes
 from navctl.common.sim.baselines import GreedyPolicy, make_baseline
 
 
-@pytest.mark.parametrize("key", ["A", "B", "C"])
+@pytest.mark.parametrize("key", ["A", "B", "C", "A-hard", "B-hard", "C-hard"])
 def test_greedy_fails_often_and_planner_reaches_the_goal(make_env, key):
     """Straight at the goal crashes in many episodes of every scene; a planner
     that knows the map flies the same starts and goals with the real turn rate,

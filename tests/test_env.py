@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 import warnings
 
@@ -12,7 +13,7 @@ from conftest import custom_scene
 from gymnasium.utils.env_checker import check_env
 
 from navctl.common.sim.env import UAVNavEnv
-from navctl.common.sim.scenes import SCENES, Box, Cylinder, build_scene, wall
+from navctl.common.sim.scenes import SCENES, Box, Cylinder, build_scene, scene_list, sensor_of, wall
 from navctl.common.sim.world import Camera, World, zbuffer_to_depth
 
 IDS = ["navctl/ObstacleCourse-v0", "navctl/Corridor-v0", "navctl/PowerPlant-v0"]
@@ -326,3 +327,48 @@ def test_sensor_realism_options(make_env):
     noisy_b = make_env(scene, depth_noise=0.05).reset(seed=0, options=opts)[0]["depth"]
     assert not np.array_equal(noisy_a, clean) and np.array_equal(noisy_a, noisy_b)
     assert 0.0 <= noisy_a.min() and noisy_a.max() <= 1.0
+
+
+# sha256 of (obstacles, size, max_steps) of today's layouts 0, 1 and 7: the published results refer to them
+TODAYS_LAYOUTS = {"A": ("be6bd70d74e55785", "2e0da51ba9f46c32", "0f630ee3c906d3cd"),
+                  "B": ("1e7e57ef727e853f", "88d7db933b72a77e", "2dc0955663aee649"),
+                  "C": ("ac1b6bb4a31f1d70", "d04a809a89a200ca", "8865d59a4c05bf36")}
+
+
+def _fingerprint(scene) -> str:
+    return hashlib.sha256(repr((scene.obstacles, scene.size, scene.max_steps)).encode()).hexdigest()[:16]
+
+
+def test_todays_levels_are_the_layouts_the_results_were_made_on():
+    for key, prints in TODAYS_LAYOUTS.items():
+        assert tuple(_fingerprint(build_scene(key, s)) for s in (0, 1, 7)) == prints, key
+        assert sensor_of(key) == {}
+
+
+def test_a_harder_level_is_denser_thinner_and_flown_with_a_real_sensor(make_env):
+    for key in "ABC":
+        for seed in range(4):
+            easy, hard = build_scene(key, seed), build_scene(f"{key}-hard", seed)
+            assert hard.key == f"{key}-hard" and hard.size == easy.size
+            assert len(hard.obstacles) > len(easy.obstacles) or (key, seed) == ("A", 2)
+
+    def thinnest(scene, kind) -> float:
+        return min(min(o.half[:2]) if kind is Box else o.radius for o in scene.obstacles if isinstance(o, kind))
+    assert thinnest(build_scene("A-hard"), Cylinder) < 0.5 * thinnest(build_scene("A"), Cylinder)
+    assert thinnest(build_scene("B-hard"), Box) == pytest.approx(0.5 * thinnest(build_scene("B"), Box))
+    env = make_env("B-hard", height=36, width=64)
+    assert (env.cfg.max_range, env.cfg.depth_noise, env.cfg.depth_dropout) == (6.0, 0.02, 0.03)
+    depth = env.reset(seed=0)[0]["depth"]
+    assert 0.005 < float((depth == 0).mean()) < 0.08          # pixels without a return
+    assert float(depth.max()) == 1.0                          # 6 m and beyond read 1.0
+    assert make_env("B-hard", depth_noise=0.0).cfg.depth_noise == 0.0   # keywords still win
+    assert make_env("B").cfg.max_range is None
+
+
+def test_scenes_of_different_depth_ranges_cannot_train_one_policy():
+    from navctl.common.sim.observation import Normalisation
+
+    assert Normalisation.of("A-hard,B-hard", 36, 64, 4).max_range == 6.0
+    assert Normalisation.of("A,B", 36, 64, 4).max_range == 10.0
+    with pytest.raises(ValueError, match="different ranges: A 10 m, A-hard 6 m"):
+        scene_list("A,A-hard")

@@ -26,19 +26,25 @@ def env_list(as_json: bool = typer.Option(False, "--json", help="print JSON inst
         env.close()
         rows.append({"key": spec.key, "id": spec.env_id, "name": spec.name, "size_m": d["size_m"],
                      "obstacles": d["obstacles"], "max_steps": d["max_steps"],
-                     "flyable_area_m2": round(d["flyable_area_m2"], 1), "description": spec.description})
+                     "flyable_area_m2": round(d["flyable_area_m2"], 1), "description": spec.description,
+                     "sensor": spec.sensor})
     if as_json:
         typer.echo(json.dumps({"scenes": rows, "defaults": asdict(EnvConfig())}, indent=2))
         return
-    typer.echo(f"{'key':<5}{'gymnasium id':<27}{'size (m)':>10}{'obstacles':>10}{'max steps':>10}"
+    typer.echo(f"{'key':<7}{'gymnasium id':<31}{'size (m)':>9}{'obstacles':>10}{'max steps':>10}"
                f"{'flyable m2':>11}  description")
     for r in rows:
         size = f"{r['size_m'][0]:.0f}x{r['size_m'][1]:.0f}"
-        typer.echo(f"{r['key']:<5}{r['id']:<27}{size:>10}{r['obstacles']:>10}{r['max_steps']:>10}"
+        typer.echo(f"{r['key']:<7}{r['id']:<31}{size:>9}{r['obstacles']:>10}{r['max_steps']:>10}"
                    f"{r['flyable_area_m2']:>11.0f}  {r['description']}")
+    sensors = {str(r["sensor"]): r["sensor"] for r in rows if r["sensor"]}
+    for sensor in sensors.values():
+        typer.echo(f"\nreal sensor ({', '.join(r['key'] for r in rows if r['sensor'] == sensor)}): "
+                   f"range {sensor['max_range']:g} m, multiplicative depth noise {sensor['depth_noise']:.0%}, "
+                   f"{sensor['depth_dropout']:.0%} of pixels without a return (read 0)")
     cfg = EnvConfig()
     typer.echo(f"\nall scenes: depth {cfg.height}x{cfg.width} (any HxW by --height/--width), "
-               f"{cfg.hfov_deg:.0f} deg HFOV, range {cfg.far:.0f} m; speed {cfg.speed} m/s, "
+               f"{cfg.hfov_deg:.0f} deg HFOV, range {cfg.far:.0f} m (a real sensor: its own); speed {cfg.speed} m/s, "
                f"step {cfg.dt} s, yaw rate +-{cfg.yaw_rate_max_deg:.0f} deg/s (lag {cfg.yaw_lag_tau} s), "
                f"altitude {cfg.altitude} m, UAV radius {cfg.uav_radius} m, "
                f"arrival radius {cfg.arrival_radius} m, start-goal >= {cfg.min_separation} m; "

@@ -37,7 +37,7 @@ from gymnasium import spaces
 
 from navctl.common.sim.envconfig import EnvConfig
 from navctl.common.sim.observation import STATE_HIGH, STATE_LOW, state_vector
-from navctl.common.sim.scenes import Scene, build_scene
+from navctl.common.sim.scenes import Scene, build_scene, sensor_of
 from navctl.common.sim.world import Camera, World
 
 OUTCOMES = ("running", "crash", "arrival", "timeout")
@@ -55,9 +55,10 @@ class UAVNavEnv(gym.Env):
             raise TypeError(f"unknown env option(s): {', '.join(sorted(unknown))}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.cfg = replace(config or EnvConfig(), **overrides)
-        self.cfg.validate()
         self.scene = scene if isinstance(scene, Scene) else build_scene(scene, layout_seed)
+        # the scene's own sensor (a harder level's) over `config`, keywords over both
+        self.cfg = replace(config or EnvConfig(), **{**sensor_of(self.scene.key), **overrides})
+        self.cfg.validate()
         self.render_mode = render_mode
         self.max_steps = self.cfg.max_steps or self.scene.max_steps
         cam = Camera(self.cfg.height, self.cfg.width, self.cfg.hfov_deg, self.cfg.near, self.cfg.far)

@@ -95,7 +95,10 @@ class Normalisation:
         """The normalisation of a run over the comma list of scenes `env`."""
         from navctl.common.sim.scenes import build_scene
 
+        from navctl.common.sim.scenes import depth_range
+
         c = config or EnvConfig()
         names = list(dict.fromkeys(e.strip() for e in env.split(",") if e.strip()))
         scenes = {n: build_scene(n) for n in names}
-        return cls({s.key: s.diagonal for s in scenes.values()}, float(c.max_range or c.far), height, width, frames)
+        return cls({s.key: s.diagonal for s in scenes.values()}, depth_range([s.key for s in scenes.values()], c),
+                   height, width, frames)

@@ -12,8 +12,8 @@ Frame: x east, y north, z up (ENU), metres; the site is centred on the origin.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Callable, Union
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Union
 
 import numpy as np
 
@@ -75,13 +75,16 @@ class Scene:
 
 @dataclass(frozen=True)
 class SceneSpec:
-    """A registered scene: its letter, gymnasium id, description and generator."""
+    """A registered scene: its key, gymnasium id, description, generator and
+    the sensor it is flown with (EnvConfig fields; an env's own keywords
+    override them)."""
 
     key: str
     name: str
     env_id: str
     description: str
     build: Callable[[int], Scene] = field(repr=False)
+    sensor: dict[str, float] = field(default_factory=dict)
 
 
 # ---------------------------------------------------------------------------
@@ -127,7 +130,21 @@ def place(rng: np.random.Generator, radius: float, taken: list[tuple[float, floa
 # A: obstacle course
 
 
-def obstacle_course(layout_seed: int = 0) -> Scene:
+@dataclass(frozen=True)
+class CourseLevel:
+    """How many of A's obstacles of each kind, how thin, how close together."""
+
+    walls: int = 4
+    boxes: int = 9
+    low_boxes: int = 2
+    cylinders: int = 6
+    poles: int = 4
+    wall_thickness: tuple[float, float] = (0.15, 0.3)
+    pole_radius: tuple[float, float] = (0.05, 0.12)
+    gap: float = 2.2                  # m, the narrowest passage between two obstacles
+
+
+def obstacle_course(layout_seed: int = 0, level: CourseLevel = CourseLevel()) -> Scene:
     """Environment A: boxes, cylinders, poles and free-standing walls of several
     sizes in a 24 m x 24 m walled arena. A few low boxes lie below the flight
     altitude: they show in the depth image but can be flown over."""
@@ -135,29 +152,31 @@ def obstacle_course(layout_seed: int = 0) -> Scene:
     size = (24.0, 24.0)
     obstacles: list[Primitive] = list(perimeter(size, 3.0, 0.2))
     taken: list[tuple[float, float, float]] = []
+    gap = level.gap
     # walls first, so the largest pieces always find room; the rest in random order
-    rest = ["box"] * 9 + ["low_box"] * 2 + ["cylinder"] * 6 + ["pole"] * 4
-    kinds = ["wall"] * 4 + [rest[i] for i in rng.permutation(len(rest))]
+    rest = ["box"] * level.boxes + ["low_box"] * level.low_boxes + ["cylinder"] * level.cylinders + \
+        ["pole"] * level.poles
+    kinds = ["wall"] * level.walls + [rest[i] for i in rng.permutation(len(rest))]
     for kind in kinds:
         if kind == "wall":
             length = rng.uniform(3.0, 6.0)
-            xy = place(rng, length / 2, taken, (12.0, 12.0), gap=2.2)
+            xy = place(rng, length / 2, taken, (12.0, 12.0), gap)
             if xy:
                 yaw = rng.choice([0.0, math.pi / 2]) + rng.uniform(-0.3, 0.3)
                 dx, dy = math.cos(yaw) * length / 2, math.sin(yaw) * length / 2
                 obstacles.append(wall(xy[0] - dx, xy[1] - dy, xy[0] + dx, xy[1] + dy,
-                                      rng.uniform(2.2, 3.0), rng.uniform(0.15, 0.3), BRICK))
+                                      rng.uniform(2.2, 3.0), rng.uniform(*level.wall_thickness), BRICK))
         elif kind in ("box", "low_box"):
             hx, hy = rng.uniform(0.3, 1.2), rng.uniform(0.3, 1.2)
             height = rng.uniform(2.0, 4.0) if kind == "box" else rng.uniform(0.4, 0.9)
-            xy = place(rng, math.hypot(hx, hy), taken, (12.0, 12.0), gap=2.2)
+            xy = place(rng, math.hypot(hx, hy), taken, (12.0, 12.0), gap)
             if xy:
                 obstacles.append(Box((xy[0], xy[1], height / 2), (hx, hy, height / 2),
                                      rng.uniform(0, math.pi), OLIVE if kind == "box" else TEAL))
         else:
-            radius = rng.uniform(0.25, 0.9) if kind == "cylinder" else rng.uniform(0.05, 0.12)
+            radius = rng.uniform(0.25, 0.9) if kind == "cylinder" else rng.uniform(*level.pole_radius)
             height = rng.uniform(2.0, 5.0)
-            xy = place(rng, radius, taken, (12.0, 12.0), gap=2.2)
+            xy = place(rng, radius, taken, (12.0, 12.0), gap)
             if xy:
                 obstacles.append(Cylinder((xy[0], xy[1], height / 2), radius, height,
                                           color=STEEL if kind == "cylinder" else RUST))
@@ -168,7 +187,18 @@ def obstacle_course(layout_seed: int = 0) -> Scene:
 # B: corridor floor plan
 
 
-def corridor(layout_seed: int = 0) -> Scene:
+@dataclass(frozen=True)
+class CorridorLevel:
+    """How narrow B's doors are, how thin its walls, how cluttered its cells."""
+
+    door_width: tuple[float, float] = (2.2, 2.8)
+    wall_thickness: float = 0.2
+    loop_doors: float = 0.3           # share of the walls off the spanning tree that get a door
+    pillars: int = 0                  # thin columns standing in the cells, off their centre
+    pillar_radius: tuple[float, float] = (0.1, 0.2)
+
+
+def corridor(layout_seed: int = 0, level: CorridorLevel = CorridorLevel()) -> Scene:
     """Environment B: an indoor floor plan of white walls on a 6 x 5 grid of
     4 m cells. A random spanning tree of the cells forms corridors with turns;
     some tree edges are doors (2.2-2.8 m openings) instead of open corridor,
@@ -179,7 +209,7 @@ def corridor(layout_seed: int = 0) -> Scene:
     cols, rows, cell = 6, 5, 4.0
     size = (cols * cell, rows * cell)
     hx, hy = size[0] / 2, size[1] / 2
-    height, thickness = 3.0, 0.2
+    height, thickness = 3.0, level.wall_thickness
 
     # edge state between neighbouring cells: "wall", "door" or "open"
     edges: dict[tuple[tuple[int, int], tuple[int, int]], str] = {}
@@ -208,7 +238,7 @@ def corridor(layout_seed: int = 0) -> Scene:
         seen.add(n)
         stack.append(n)
     for k, state in edges.items():
-        if state == "wall" and rng.random() < 0.3:
+        if state == "wall" and rng.random() < level.loop_doors:
             edges[k] = "door"
     for _ in range(2):  # rooms: open every inner edge of a 2 x 2 block
         i, j = int(rng.integers(cols - 1)), int(rng.integers(rows - 1))
@@ -231,12 +261,17 @@ def corridor(layout_seed: int = 0) -> Scene:
         if state == "wall":
             obstacles.append(wall(*p0, *p1, height, thickness))
             continue
-        width = rng.uniform(2.2, 2.8)
+        width = rng.uniform(*level.door_width)
         s0 = rng.uniform(0.4, cell - width - 0.4)  # door from s0 to s0 + width along the edge
         ux, uy = (p1[0] - p0[0]) / cell, (p1[1] - p0[1]) / cell
         obstacles.append(wall(*p0, p0[0] + ux * s0, p0[1] + uy * s0, height, thickness))
         obstacles.append(wall(p0[0] + ux * (s0 + width), p0[1] + uy * (s0 + width), *p1,
                               height, thickness))
+    # pillars 0.5-1 m off a cell's centre along both axes: 2.2 m or more of corridor stays on the far side
+    for i, j in rng.permutation([(i, j) for i in range(cols) for j in range(rows)])[:level.pillars]:
+        dx, dy = rng.choice([-1.0, 1.0], 2) * rng.uniform(0.5, 1.0, 2)
+        obstacles.append(Cylinder((-hx + (i + 0.5) * cell + dx, -hy + (j + 0.5) * cell + dy, height / 2),
+                                  rng.uniform(*level.pillar_radius), height, color=CONCRETE))
     return Scene("B", "Corridor", size, tuple(obstacles), max_steps=300, layout_seed=layout_seed)
 
 
@@ -280,7 +315,17 @@ def _pipe_rack(x: float, y: float, yaw: float, length: float,
     return parts
 
 
-def power_plant(layout_seed: int = 0) -> Scene:
+@dataclass(frozen=True)
+class PlantLevel:
+    """How many of C's tanks, pipe racks and inner fences, how close together."""
+
+    tanks: int = 5
+    racks: int = 4
+    fences: int = 2
+    gap: float = 2.6                  # m, the narrowest passage between two structures
+
+
+def power_plant(layout_seed: int = 0, level: PlantLevel = PlantLevel()) -> Scene:
     """Environment C: a 40 m x 40 m fenced plant site in the manner of a nuclear
     station: two cooling towers, two reactor buildings, tanks, pipe racks at
     several heights, inner fences and small service buildings."""
@@ -289,7 +334,7 @@ def power_plant(layout_seed: int = 0) -> Scene:
     half = (20.0, 20.0)
     obstacles: list[Primitive] = list(perimeter(size, 2.5, 0.05, CONCRETE))  # thin fence
     taken: list[tuple[float, float, float]] = []
-    gap = 2.6
+    gap = level.gap
     for _ in range(2):
         scale = rng.uniform(0.85, 1.0)
         xy = place(rng, 3.2 * scale, taken, half, gap)
@@ -299,17 +344,17 @@ def power_plant(layout_seed: int = 0) -> Scene:
         xy = place(rng, 4.8, taken, half, gap)
         if xy:
             obstacles += _reactor(*xy, rng.uniform(0, math.pi / 2), rng)
-    for _ in range(5):
+    for _ in range(level.tanks):
         r, h = rng.uniform(0.8, 1.8), rng.uniform(3.0, 6.0)
         xy = place(rng, r, taken, half, gap)
         if xy:
             obstacles.append(Cylinder((xy[0], xy[1], h / 2), r, h, color=WHITE))
-    for _ in range(4):
+    for _ in range(level.racks):
         length = rng.uniform(6.0, 9.0)
         xy = place(rng, length / 2, taken, half, gap)
         if xy:
             obstacles += _pipe_rack(*xy, rng.choice([0.0, math.pi / 2]), length, rng)
-    for _ in range(2):  # inner fence segments
+    for _ in range(level.fences):  # inner fence segments
         length = rng.uniform(5.0, 8.0)
         xy = place(rng, length / 2, taken, half, gap)
         if xy:
@@ -337,6 +382,26 @@ def open_field(layout_seed: int = 0) -> Scene:
                  layout_seed=layout_seed)
 
 
+# ---------------------------------------------------------------------------
+# harder levels: the same kinds of layout, denser and thinner obstacles,
+# narrower doors, and a sensor as a real depth camera's (a 6 m range, 2 %
+# noise, 3 % of pixels without a return), so that obstacles passed out of
+# view and seen late are the rule; today's levels stay as they are
+
+
+COURSE_HARD = CourseLevel(walls=7, boxes=11, low_boxes=3, cylinders=7, poles=10, wall_thickness=(0.06, 0.12),
+                          pole_radius=(0.03, 0.06), gap=1.8)
+CORRIDOR_HARD = CorridorLevel(door_width=(1.7, 2.1), wall_thickness=0.1, pillars=8, pillar_radius=(0.08, 0.15))
+PLANT_HARD = PlantLevel(tanks=4, racks=7, fences=6, gap=1.8)
+REAL_SENSOR = {"max_range": 6.0, "depth_noise": 0.02, "depth_dropout": 0.03}
+
+
+def _harder(build: Callable[..., Scene], level: Any, key: str, name: str) -> Callable[[int], Scene]:
+    def harder(layout_seed: int = 0) -> Scene:
+        return replace(build(layout_seed, level), key=key, name=name)
+    return harder
+
+
 SCENES: dict[str, SceneSpec] = {
     spec.key: spec
     for spec in (
@@ -351,6 +416,15 @@ SCENES: dict[str, SceneSpec] = {
                   power_plant),
         SceneSpec("open", "OpenField", "navctl/OpenField-v0",
                   "empty walled arena (sanity checks and learning tests)", open_field),
+        SceneSpec("A-hard", "ObstacleCourseHard", "navctl/ObstacleCourseHard-v0",
+                  "A, denser: more and thinner walls and poles, 1.8 m passages; real sensor",
+                  _harder(obstacle_course, COURSE_HARD, "A-hard", "ObstacleCourseHard"), REAL_SENSOR),
+        SceneSpec("B-hard", "CorridorHard", "navctl/CorridorHard-v0",
+                  "B, narrower: 1.7-2.1 m doors, thinner walls, pillars in the cells; real sensor",
+                  _harder(corridor, CORRIDOR_HARD, "B-hard", "CorridorHard"), REAL_SENSOR),
+        SceneSpec("C-hard", "PowerPlantHard", "navctl/PowerPlantHard-v0",
+                  "C, denser: more pipe racks and fences, 1.8 m passages; real sensor",
+                  _harder(power_plant, PLANT_HARD, "C-hard", "PowerPlantHard"), REAL_SENSOR),
     )
 }
 
@@ -369,6 +443,28 @@ def build_scene(name: str, layout_seed: int = 0) -> Scene:
     return scene_spec(name).build(layout_seed)
 
 
+def sensor_of(key: str) -> dict[str, float]:
+    """The sensor settings a registered scene is flown with ({} for a scene
+    that is no registered one: a test's or a user's own)."""
+    spec = SCENES.get(key)
+    return dict(spec.sensor) if spec else {}
+
+
+def depth_range(keys: list[str], config: Any = None) -> float:
+    """The range (m) at which depth reads 1.0 in every scene of `keys` (the
+    scene's sensor, else `config`'s EnvConfig, else the default): one policy
+    sees one normalisation, so scenes that differ in it cannot be trained
+    together (ValueError naming them)."""
+    from navctl.common.sim.envconfig import EnvConfig
+
+    c = config or EnvConfig()
+    ranges = {k: float(sensor_of(k).get("max_range") or c.max_range or c.far) for k in keys}
+    if len(set(ranges.values())) > 1:
+        raise ValueError("one policy cannot train on scenes whose depth reads 1.0 at different ranges: "
+                         + ", ".join(f"{k} {v:g} m" for k, v in ranges.items()))
+    return next(iter(ranges.values()))
+
+
 def scene_list(env: str, actors: int | None = None) -> list[str]:
     """The scenes of a comma list (`A,B,C`), each checked, so a bad name
     fails before any work; with `actors`, checked that they fly every scene
@@ -379,6 +475,7 @@ def scene_list(env: str, actors: int | None = None) -> list[str]:
         raise ValueError("--env names no scene")
     for e in envs:
         scene_spec(e)
+    depth_range([scene_spec(e).key for e in envs])
     scenes = len(dict.fromkeys(envs))
     if actors is not None and actors < scenes:
         raise ValueError(f"{actors} actor(s) cannot fly {scenes} scenes ({env}): actor i flies scene i mod "
