@@ -94,7 +94,7 @@ class OnnxAgent(Acting):
         self.step = int(meta["step"])
         cfg = self.cfg
         super().__init__(cfg.net.frames, cfg.height, cfg.width, cfg.algo.hierarchical, cfg.n_sub_policies,
-                         cfg.sub_steps, seed)
+                         cfg.sub_steps, seed, cfg.master_keep_margin)
         self._outputs: list[np.ndarray] | None = None
 
     def run(self) -> list[np.ndarray]:
@@ -112,8 +112,8 @@ class OnnxAgent(Acting):
         super().observe(obs)
         self._outputs = None
 
-    def choose(self) -> int:
-        return int(np.argmax(self.run()[0][0]))
+    def master_values(self) -> np.ndarray:
+        return self.run()[0][0]
 
     def sub_action(self, k: int, deterministic: bool) -> tuple[np.ndarray, np.ndarray | None]:
         if not deterministic:

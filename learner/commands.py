@@ -84,6 +84,9 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
              layout_seed: int = LayoutOpt,
              sub_policy: Optional[int] = typer.Option(None, "--sub-policy", min=0, help="overrule the master: "
                                                       "fly this sub-policy alone"),
+             keep_margin: Optional[float] = bounded(None, (0, 1e6), "--keep-margin", help="the master keeps the "
+                                                    "flying sub-policy unless another's Q beats it by more (default: "
+                                                    "as trained, master_keep_margin)"),
              by_detour: bool = typer.Option(False, "--by-detour", help="also split success by how far the "
                                             "shortest free path detours from the straight line"),
              flight_map: Optional[Path] = typer.Option(None, "--map", help="also draw the episodes on the "
@@ -107,6 +110,10 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
             fail(f"--sub-policy {sub_policy}: this {cfg.algo.name} policy has "
                   + (f"sub-policies 0-{cfg.n_sub_policies - 1}" if cfg.algo.hierarchical else "no master to overrule"))
         agent.overrule = sub_policy
+    if keep_margin is not None:
+        if not cfg.algo.hierarchical:
+            fail(f"--keep-margin: this {cfg.algo.name} policy has no master")
+        agent.keep_margin = keep_margin
     e = make_env(env, cfg.height, cfg.width, layout_seed)
     flights: list[Flight] | None = [] if flight_map is not None else None   # kept only to be drawn
     result = run_episodes(e, AgentPolicy(agent), episodes, seed, flights)
@@ -119,7 +126,8 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                        f"{result.success_rate:.0%}" + (f", {result.sub_policy_switches:.1f} hand-overs per episode"
                                                        if result.sub_policy_switches is not None else ""))
     doc = {"checkpoint": str(checkpoint.resolve(checkpoint_path)), "algo": cfg.algo.name, "env": e.scene.key,
-           "seed": seed, "layout_seed": layout_seed, "sub_policy_alone": sub_policy, **result.to_dict()}
+           "seed": seed, "layout_seed": layout_seed, "sub_policy_alone": sub_policy,
+           "keep_margin": agent.keep_margin if cfg.algo.hierarchical else None, **result.to_dict()}
     if by_detour:
         doc["success_by_detour"] = success_by_detour(e, result.outcomes, seed)
     e.close()

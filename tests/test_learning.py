@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from navctl.common.algorithm.acting import Acting
 from navctl.common.algorithm.agent import Agent, to_u8
 from navctl.common.algorithm.config import ALGOS, TABLE_III, Switches, TrainConfig, preset, switches_from
 from navctl.common.algorithm.networks import Encoder, SubPolicy, Trunk
@@ -243,6 +244,34 @@ def test_master_chooses_every_n_steps():
     flat = Agent(tiny("drq"), [SubPolicy(tiny("drq").net, ALGOS["drq"])], None)
     flat.reset(obs)
     assert not any(flat.act("eval").new_segment for _ in range(4))
+
+
+class _ScriptedMaster(Acting):
+    """An acting core whose master reads its Q-values from a script."""
+
+    def __init__(self, values: list[list[float]], margin: float):
+        super().__init__(1, 4, 4, hierarchical=True, n_sub=3, sub_steps=1, keep_margin=margin)
+        self.values = iter(values)
+
+    def master_values(self) -> np.ndarray:
+        return np.array(next(self.values))
+
+    def sub_action(self, k: int, deterministic: bool):
+        return np.zeros(1, np.float32), None
+
+
+@pytest.mark.parametrize("margin,picks", [(0.0, [0, 1, 0, 2, 1]), (0.5, [0, 0, 0, 2, 1])])
+def test_a_keep_margin_hands_over_only_when_another_sub_policy_is_clearly_better(margin, picks):
+    """Algorithm 1's greedy master takes the argmax at every decision; with a
+    keep margin it keeps the flying sub-policy while its Q is within the
+    margin of the best, and an episode's first decision is the argmax."""
+    q = [[1.0, 0.0, 0.0], [1.0, 1.3, 0.0], [1.2, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 2.0, 1.9]]
+    agent = _ScriptedMaster(q, margin)
+    obs = {"depth": np.zeros((1, 4, 4), np.float32), "state": np.zeros(3, np.float32)}
+    agent.reset(obs)
+    got = [agent.act("eval").sub_policy for _ in range(4)]
+    agent.reset(obs)   # a new episode: no flying sub-policy to keep
+    assert got + [agent.act("eval").sub_policy] == picks
 
 
 def test_to_u8_quantises_like_the_replay():

@@ -88,6 +88,9 @@ def test_eval_shows_how_the_master_shares_the_flying_and_can_be_overruled(tmp_pa
         assert doc["sub_policy_share"] == [1.0 if j == k else 0.0 for j in range(3)] and doc["sub_policy_alone"] == k
         assert doc["sub_policy_switches"] == 0
     assert any(doc["mean_return"] != base["mean_return"] for doc in alone)
+    kept = json.loads(navctl("eval", "-c", model, "--env", "B", "--episodes", "4", "--keep-margin", "1e6",
+                             "--json").stdout)   # the master's first pick flies each whole episode
+    assert kept["sub_policy_switches"] == 0 and kept["keep_margin"] == 1e6 and base["keep_margin"] == 0.0
     bad = navctl("eval", "-c", model, "--env", "B", "--episodes", "1", "--sub-policy", "3", check=False)
     assert bad.returncode == 2 and "sub-policies 0-2" in bad.stderr
 

@@ -35,24 +35,38 @@ class Decision:
 
 class Acting:
     """Window and segment state of one acting agent; subclasses supply the
-    networks through `choose` (the master's greedy pick) and `sub_action`.
-    `overrule`, when set, replaces every master choice with that sub-policy
-    (how good one sub-policy is alone: `navctl eval --sub-policy K`)."""
+    networks through `master_values` (the master's Q per sub-policy) and
+    `sub_action`. `overrule`, when set, replaces every master choice with
+    that sub-policy (how good one sub-policy is alone: `navctl eval
+    --sub-policy K`). `keep_margin` (TrainConfig.master_keep_margin): the
+    greedy master keeps the flying sub-policy unless another's Q is higher
+    by more than it."""
 
     overrule: int | None = None
 
     def __init__(self, frames: int, height: int, width: int, hierarchical: bool, n_sub: int, sub_steps: int,
-                 seed: int = 0):
+                 seed: int = 0, keep_margin: float = 0.0):
         self.hierarchical, self.n_sub, self.sub_steps = hierarchical, n_sub, sub_steps
+        self.keep_margin = keep_margin
         self.rng = np.random.default_rng(seed)
         self.window = np.zeros((frames, height, width), np.uint8)
         self.state = np.zeros(STATE_SIZE, np.float32)
         self.k = 0
         self.segment_steps = 0
 
-    def choose(self) -> int:
-        """The master's greedy sub-policy for the current window and state."""
+    def master_values(self) -> np.ndarray:
+        """The master's Q-value (M,) of each sub-policy for the current window and state."""
         raise NotImplementedError
+
+    def choose(self) -> int:
+        """The greedy master's pick: the best sub-policy, or the flying one
+        where it is within `keep_margin` of the best (never at an episode's
+        first decision)."""
+        q = self.master_values()
+        best = int(np.argmax(q))
+        if self.keep_margin > 0 and self.segment_steps > 0 and q[self.k] >= q[best] - self.keep_margin:
+            return self.k
+        return best
 
     def sub_action(self, k: int, deterministic: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """Sub-policy k's action (1,) and attention weights (T,) or None."""

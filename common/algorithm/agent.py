@@ -29,7 +29,7 @@ class Agent(Acting):
         if cfg.algo.hierarchical and master is None:
             raise ValueError("a hierarchical agent needs a master network")
         super().__init__(cfg.net.frames, cfg.height, cfg.width, cfg.algo.hierarchical, cfg.n_sub_policies,
-                         cfg.sub_steps, seed)
+                         cfg.sub_steps, seed, cfg.master_keep_margin)
         self.cfg, self.subs, self.master, self.device = cfg, subs, master, device
 
     @staticmethod
@@ -83,9 +83,9 @@ class Agent(Acting):
         frames = torch.as_tensor(self.window, device=self.device).unsqueeze(0)
         return frames, torch.as_tensor(self.state, device=self.device).unsqueeze(0)
 
-    def choose(self) -> int:
+    def master_values(self) -> np.ndarray:
         with torch.no_grad():
-            return int(self.master(*self._tensors()).argmax(dim=1))
+            return self.master(*self._tensors())[0].cpu().numpy()
 
     def sub_action(self, k: int, deterministic: bool) -> tuple[np.ndarray, np.ndarray | None]:
         action, weights = self.subs[k].act(*self._tensors(), deterministic=deterministic)

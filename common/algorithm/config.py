@@ -172,6 +172,9 @@ class TrainConfig:
     # SAC is off-policy, and the paper's own rings leave each about a third of the data
     # (docs/results.md, "How the hierarchy splits the data")
     shared_sub_replay: bool = False
+    # the greedy master keeps the flying sub-policy unless another's Q beats it by more than this:
+    # a hand-over on evidence, not on the noise between near-equal Q-values (0: Algorithm 1's argmax)
+    master_keep_margin: float = 0.0
     master_gamma_n: bool = False         # bootstrap Eq. 10 with gamma**N instead of gamma (paper)
     master_target_every: int = 100       # master updates between hard target copies
     eps_start: float = 1.0               # master epsilon-greedy schedule after the seed phase
@@ -198,6 +201,8 @@ class TrainConfig:
         self.algo.validate()
         if self.gamma > 1 or self.tau > 1 or not 0 <= self.eps_end <= self.eps_start <= 1:
             raise ValueError("gamma and tau must be <= 1, and 0 <= eps_end <= eps_start <= 1")
+        if self.master_keep_margin < 0:
+            raise ValueError(f"master_keep_margin must be >= 0, got {self.master_keep_margin!r}")
         if self.replay_ratio > MAX_REPLAY_RATIO:
             raise ValueError(f"replay_ratio must be <= {MAX_REPLAY_RATIO:g} updates per env step, "
                              f"got {self.replay_ratio!r}")
