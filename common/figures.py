@@ -214,17 +214,23 @@ def time_curves_figure(runs: dict[str, list[tuple[float, float]]], target: float
 def hierarchy_figure(history, out: Path, title: str) -> None:
     """How a hierarchical run's master shared out the flying over training
     (`navctl.learner.metrics.HierarchyHistory`): evaluation success and
-    hand-overs; each sub-policy's share of the evaluation steps (dashed: of
+    hand-overs (triangles: each sub-policy alone at each checkpoint); each sub-policy's share of the evaluation steps (dashed: of
     the last steps before crashes); its share of the transitions flown in
     training, beside the master's epsilon; the master's mean Q and loss."""
     colours = plt.get_cmap("tab10").colors
     fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharex=True)
     (success, flown), (data, master) = axes
+    for a in history.alone:   # each checkpoint's sub-policies alone, beside the evaluations
+        for k, rate in enumerate(a["alone"]):
+            success.scatter(a["step"], 100 * rate, marker="^", s=22, color=colours[k % 10],
+                            label=f"sub-policy {k} alone" if a is history.alone[0] else None)
     ev = history.evals
     steps = [e["step"] for e in ev]
     success.plot(steps, [100 * e["success_rate"] for e in ev], marker="o", color="black", label="success")
     success.set_ylabel("evaluation success (%)")
     success.set_ylim(0, 100)
+    if history.alone:
+        success.legend(fontsize=7, loc="upper left")
     hand = success.twinx()
     hand.plot(steps, [e.get("sub_policy_switches") for e in ev], marker=".", color="tab:red", label="hand-overs")
     hand.set_ylabel("hand-overs per episode", color="tab:red")

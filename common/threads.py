@@ -10,7 +10,11 @@ host's count) and the busy processes it starts beside itself, then `apply`s
 the answer before torch is imported and prints `ThreadPlan.line()`.
 
 - torch threads = the cores left after the other busy processes, at least 1
-  (`--threads` overrides it, and is honoured in every mode);
+  (`--threads` overrides it, and is honoured in every mode); the others are
+  those it starts beside itself plus those already running elsewhere on
+  the machine (its 1-minute load average, rounded down): a serial run
+  started beside a training run took two spinning threads and ran 25x
+  slower than on one;
 - where the process shares cores (others, or more threads than cores asked
   for), OpenMP waits passively (OMP_WAIT_POLICY=PASSIVE): a waiting thread
   sleeps instead of burning the core an actor needs;
@@ -58,6 +62,15 @@ def _cgroup_quota() -> float | None:
         return None
 
 
+def busy_elsewhere() -> int:
+    """Busy processes already running on the machine: its 1-minute load
+    average, rounded down (0 where the platform has none)."""
+    try:
+        return int(os.getloadavg()[0])
+    except (OSError, AttributeError):
+        return 0
+
+
 @dataclass(frozen=True)
 class ThreadPlan:
     role: str          # who decides: "learner", "serial", "bench", ...
@@ -65,23 +78,28 @@ class ThreadPlan:
     others: int        # busy processes it starts beside itself
     torch_threads: int
     requested: bool    # --threads gave the count
+    elsewhere: int = 0  # busy processes already running on the machine
 
     @property
     def shared(self) -> bool:
         """Whether the cores are shared, so OpenMP must not spin."""
-        return self.others > 0 or self.torch_threads > self.cores
+        return self.others + self.elsewhere > 0 or self.torch_threads > self.cores
 
     def line(self) -> str:
+        load = f" and {self.elsewhere} elsewhere (load average)" if self.elsewhere else ""
         why = "--threads" if self.requested else \
-            f"{self.cores} core(s) less {self.others} busy process(es) beside it, at least 1"
+            f"{self.cores} core(s) less {self.others} busy process(es) beside it{load}, at least 1"
         wait = "passive (cores shared)" if self.shared else "active (cores to itself)"
         return f"{self.role}: {self.torch_threads} torch thread(s) ({why}); OpenMP wait {wait}"
 
 
-def decide(role: str, others: int = 0, requested: int | None = None, cores: int | None = None) -> ThreadPlan:
+def decide(role: str, others: int = 0, requested: int | None = None, cores: int | None = None,
+           elsewhere: int | None = None) -> ThreadPlan:
+    """`elsewhere` defaults to what the machine's load says (`busy_elsewhere`)."""
     cores = available_cores() if cores is None else cores
-    threads = requested if requested is not None else max(1, cores - others)
-    return ThreadPlan(role, cores, others, threads, requested is not None)
+    elsewhere = busy_elsewhere() if elsewhere is None else elsewhere
+    threads = requested if requested is not None else max(1, cores - others - elsewhere)
+    return ThreadPlan(role, cores, others, threads, requested is not None, elsewhere)
 
 
 def apply(plan: ThreadPlan) -> ThreadPlan:

@@ -191,11 +191,15 @@ def plot_bars(evals: list[Path] = typer.Argument(..., help="JSON files of navctl
 def plot_hierarchy(run: Path = typer.Argument(..., help="a hierarchical run's folder (its metrics.jsonl)"),
                    out: Path = typer.Option(Path("hierarchy.png"), "--out", "-o"),
                    env: Optional[str] = typer.Option(None, "--env", "-e", help="the scene's evaluations, where "
-                                                     "the run evaluates on several (default: its first)")) -> None:
+                                                     "the run evaluates on several (default: its first)"),
+                   alone: int = typer.Option(0, "--alone", min=0, max=1000, help="also fly each checkpoint this "
+                                             "many episodes with its master and with each sub-policy alone")) -> None:
     """How the master shared out the flying over training: evaluation success
     and hand-overs per episode, each sub-policy's share of the evaluation
     steps (and of the last steps before crashes) and of the transitions
-    flown in training, the master's mean Q-value and TD loss."""
+    flown in training, the master's mean Q-value and TD loss; with --alone,
+    each checkpoint's success with its master against each sub-policy's alone."""
+    from navctl.common import runfolder
     from navctl.common.figures import hierarchy_figure
     from navctl.learner.metrics import hierarchy_history
 
@@ -205,10 +209,29 @@ def plot_hierarchy(run: Path = typer.Argument(..., help="a hierarchical run's fo
         fail(str(e))
     if not history.evals and not history.train:
         fail(f"{run} has no train or eval records yet")
+    if alone:
+        history.alone = [_alone(ck, history.env, alone) for ck in runfolder.checkpoints(run)]
     for line in history.summary():
         typer.echo(line)
     hierarchy_figure(history, out, f"{run.name}: the master's choices on {history.env}")
     typer.echo(f"wrote {out}")
+
+
+def _alone(ck: Path, env: str, episodes: int) -> dict:
+    """A checkpoint's success on the training evaluations' episodes, with its
+    master and with each sub-policy alone (the master overruled)."""
+    from navctl.common.algorithm import checkpoint
+    from navctl.common.algorithm.agent import AgentPolicy
+    from navctl.common.evaluation import EVAL_SEED, run_episodes
+
+    agent = checkpoint.load_agent(ck)
+    e = make_env(env, agent.cfg.height, agent.cfg.width, 0)
+    rates = []
+    for k in [None, *range(agent.cfg.n_sub_policies)]:
+        agent.overrule = k
+        rates.append(run_episodes(e, AgentPolicy(agent), episodes, EVAL_SEED).success_rate)
+    e.close()
+    return {"step": int(checkpoint.read_state(ck)["step"]), "success": rates[0], "alone": rates[1:]}
 
 
 def plot_attention(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c"), env: str = EnvOpt,

@@ -8,7 +8,7 @@ import json
 import time
 import warnings
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Callable
 
@@ -193,6 +193,7 @@ class HierarchyHistory:
     env: str
     evals: list[dict[str, Any]]     # step, success_rate, sub_policy_share, ..._before_crash, sub_policy_switches
     train: list[dict[str, Any]]     # step, data_share, master_q, master_loss, epsilon
+    alone: list[dict[str, Any]] = field(default_factory=list)   # step, success (with its master), alone [per sub]
 
     def summary(self) -> list[str]:
         """The lines a person reads before the figure."""
@@ -208,6 +209,9 @@ class HierarchyHistory:
             t = shares[-1]
             lines.append(f"transitions flown by each sub-policy at step {t['step']}: "
                          f"{[round(x, 3) for x in t['data_share']]}")
+        for a in self.alone:
+            lines.append(f"checkpoint {a['step']}: success {a['success']:.0%} with its master, "
+                         + ", ".join(f"sub-policy {k} alone {v:.0%}" for k, v in enumerate(a["alone"])))
         q = [t for t in self.train if t.get("master_q") is not None]
         if q:
             lines.append(f"master mean Q {q[0]['master_q']:+.2f} at step {q[0]['step']}, "

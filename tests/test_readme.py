@@ -194,7 +194,9 @@ def test_readme_main_job_runs_as_make_run_would(tmp_path):
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "with 2 actor process(es)" in proc.stdout and "checkpoint at step" in proc.stdout
     # the learner leaves the 2 actors and the evaluator their cores
-    assert decide("learner", others=3).line() in proc.stdout and "replay ratio 0.25" in proc.stdout
+    plan = decide("learner", others=3, elsewhere=0)
+    assert re.search(rf"learner: \d+ torch thread\(s\) \({plan.cores} core\(s\) less 3 busy process\(es\) beside it",
+                     proc.stdout) and "replay ratio 0.25" in proc.stdout
     c = checkpoint.read_state(run)["state"]["counters"]
     assert c["env_steps"] >= 500 and c["episodes"] > 0 and c["master_updates"] > 0
     # the samples-per-insert limiter: a quarter of an update per env step after the

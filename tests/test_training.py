@@ -201,7 +201,7 @@ def test_train_and_eval_from_the_command_line(tmp_path):
     assert navctl("env", "rollout", "--env", "open", "--episodes", "2", "--height", "16", "--width", "24",
                   "--out", str(greedy)).returncode == 0
     for args in (("curves", str(run), "--baseline", str(greedy)), ("bars", str(tmp_path / "eval.json"), str(greedy)),
-                 ("attention", "--checkpoint", str(run), "--env", "open"), ("hierarchy", str(run))):
+                 ("attention", "--checkpoint", str(run), "--env", "open"), ("hierarchy", str(run), "--alone", "2")):
         png = tmp_path / f"{args[0]}.png"
         proc = navctl("plot", *args, "--out", str(png))
         assert proc.returncode == 0, proc.stderr
@@ -209,6 +209,9 @@ def test_train_and_eval_from_the_command_line(tmp_path):
     assert "last evaluation (step 100): success" in proc.stdout and "hand-overs per episode" in proc.stdout
     assert re.search(r"transitions flown by each sub-policy at step 1\d\d: \[", proc.stdout), proc.stdout
     assert "master mean Q" in proc.stdout
+    alone = re.findall(r"checkpoint (\d+): success \d+% with its master, sub-policy 0 alone \d+%, sub-policy 1 "
+                       r"alone \d+%, sub-policy 2 alone \d+%", proc.stdout)
+    assert len(alone) == len(runfolder.checkpoints(run)) >= 2, proc.stdout
     proc = navctl("plot", "curves", str(tmp_path), "--out", str(tmp_path / "x.png"))
     assert proc.returncode == 2 and "not a training run" in proc.stderr
     flat = tmp_path / "flat"   # a run without a master has no hierarchy to draw
