@@ -149,12 +149,26 @@ def success_by_detour(env: UAVNavEnv, outcomes: list[str], seed: int = 0) -> lis
     return rows
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a success rate of `successes` in `n`
+    episodes (z = 1.96), which stays inside [0, 1] and is honest at 0 and n,
+    where the normal approximation claims no uncertainty at all."""
+    if n < 1:
+        raise ValueError("an interval needs at least one episode")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
 def summary(doc: dict[str, Any]) -> list[str]:
     """The lines a person reads of one evaluation result (a `navctl eval` or
     `env rollout` document)."""
     crash = doc["mean_collision_steps"]
     name = doc.get("algo") or doc.get("policy")
-    lines = [f"{doc['env']} {name}: {doc['episodes']} episodes  success {doc['success_rate']:.0%}  "
+    lo, hi = wilson_interval(round(doc["success_rate"] * doc["episodes"]), doc["episodes"])
+    lines = [f"{doc['env']} {name}: {doc['episodes']} episodes  success {doc['success_rate']:.0%} "
+             f"(95 % interval {lo:.0%}-{hi:.0%})  "
              f"collision {doc['collision_rate']:.0%}  timeout {doc['timeout_rate']:.0%}  "
              f"mean return {doc['mean_return']:+.2f}  mean steps {doc['mean_steps']:.1f}  "
              f"steps to crash {'-' if crash is None else f'{crash:.1f}'}"

@@ -231,9 +231,11 @@ def hierarchy_figure(history, out: Path, title: str) -> None:
     success.set_ylim(0, 100)
     if history.alone:
         success.legend(fontsize=7, loc="upper left")
-    hand = success.twinx()
-    hand.plot(steps, [e.get("sub_policy_switches") for e in ev], marker=".", color="tab:red", label="hand-overs")
-    hand.set_ylabel("hand-overs per episode", color="tab:red")
+    switches = [(e["step"], e["sub_policy_switches"]) for e in ev if e.get("sub_policy_switches") is not None]
+    if switches:   # evaluations written before hand-overs were counted have none
+        hand = success.twinx()
+        hand.plot(*zip(*switches), marker=".", color="tab:red")
+        hand.set_ylabel("hand-overs per episode", color="tab:red")
     success.set_title("evaluations")
 
     def per_sub(ax, points: list[tuple[int, list[float] | None]], **style) -> None:

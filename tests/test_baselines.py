@@ -50,3 +50,18 @@ def test_run_episodes_counts_outcomes_and_keeps_each_flight(make_env):
 def test_unknown_baseline_is_refused(make_env):
     with pytest.raises(ValueError, match="greedy, random, planner"):
         make_baseline("oracle", make_env("open"))
+
+
+def test_success_intervals_are_wilsons_and_stay_within_zero_and_one():
+    """Published values of the 95 % Wilson interval; at 0 and n the interval
+    still has width (the normal approximation would claim none)."""
+    from navctl.common.evaluation import wilson_interval
+
+    lo, hi = wilson_interval(82, 100)
+    assert (round(lo, 3), round(hi, 3)) == (0.733, 0.883)
+    lo, hi = wilson_interval(0, 40)
+    assert lo == 0.0 and round(hi, 3) == 0.088
+    lo, hi = wilson_interval(40, 40)
+    assert round(lo, 3) == 0.912 and hi == 1.0
+    with pytest.raises(ValueError):
+        wilson_interval(0, 0)

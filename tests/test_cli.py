@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from navctl.common.evaluation import wilson_interval
+
 NAVCTL = shutil.which("navctl") or str(Path(sys.executable).with_name("navctl"))
 
 
@@ -44,6 +46,8 @@ def test_env_rollout_prints_rates_and_writes_json(tmp_path):
     assert "success" in proc.stdout and "collision" in proc.stdout
     r = json.loads(out.read_text())
     assert r["episodes"] == 5 and r["policy"] == "greedy"
+    lo, hi = wilson_interval(round(5 * r["success_rate"]), 5)
+    assert f"success {r['success_rate']:.0%} (95 % interval {lo:.0%}-{hi:.0%})" in proc.stdout
     assert r["success_rate"] + r["collision_rate"] + r["timeout_rate"] == pytest.approx(1.0)
 
 
