@@ -214,9 +214,10 @@ def time_curves_figure(runs: dict[str, list[tuple[float, float]]], target: float
 def hierarchy_figure(history, out: Path, title: str) -> None:
     """How a hierarchical run's master shared out the flying over training
     (`navctl.learner.metrics.HierarchyHistory`): evaluation success and
-    hand-overs (triangles: each sub-policy alone at each checkpoint); each sub-policy's share of the evaluation steps (dashed: of
-    the last steps before crashes); its share of the transitions flown in
-    training, beside the master's epsilon; the master's mean Q and loss."""
+    hand-overs (triangles: each sub-policy alone at each checkpoint); each
+    sub-policy's share of the evaluation steps (dashed: of the last steps
+    before crashes); its share of the transitions flown in training, beside
+    the master's epsilon; the master's mean Q and loss."""
     colours = plt.get_cmap("tab10").colors
     fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharex=True)
     (success, flown), (data, master) = axes

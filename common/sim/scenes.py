@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import Any, Callable, Union
 
 import numpy as np
@@ -396,12 +397,6 @@ PLANT_HARD = PlantLevel(tanks=4, racks=7, fences=6, gap=1.8)
 REAL_SENSOR = {"max_range": 6.0, "depth_noise": 0.02, "depth_dropout": 0.03}
 
 
-def _harder(build: Callable[..., Scene], level: Any, key: str, name: str) -> Callable[[int], Scene]:
-    def harder(layout_seed: int = 0) -> Scene:
-        return replace(build(layout_seed, level), key=key, name=name)
-    return harder
-
-
 SCENES: dict[str, SceneSpec] = {
     spec.key: spec
     for spec in (
@@ -418,13 +413,13 @@ SCENES: dict[str, SceneSpec] = {
                   "empty walled arena (sanity checks and learning tests)", open_field),
         SceneSpec("A-hard", "ObstacleCourseHard", "navctl/ObstacleCourseHard-v0",
                   "A, denser: more and thinner walls and poles, 1.8 m passages; real sensor",
-                  _harder(obstacle_course, COURSE_HARD, "A-hard", "ObstacleCourseHard"), REAL_SENSOR),
+                  partial(obstacle_course, level=COURSE_HARD), REAL_SENSOR),
         SceneSpec("B-hard", "CorridorHard", "navctl/CorridorHard-v0",
                   "B, narrower: 1.7-2.1 m doors, thinner walls, pillars in the cells; real sensor",
-                  _harder(corridor, CORRIDOR_HARD, "B-hard", "CorridorHard"), REAL_SENSOR),
+                  partial(corridor, level=CORRIDOR_HARD), REAL_SENSOR),
         SceneSpec("C-hard", "PowerPlantHard", "navctl/PowerPlantHard-v0",
                   "C, denser: more pipe racks and fences, 1.8 m passages; real sensor",
-                  _harder(power_plant, PLANT_HARD, "C-hard", "PowerPlantHard"), REAL_SENSOR),
+                  partial(power_plant, level=PLANT_HARD), REAL_SENSOR),
     )
 }
 
@@ -440,7 +435,10 @@ def scene_spec(name: str) -> SceneSpec:
 
 
 def build_scene(name: str, layout_seed: int = 0) -> Scene:
-    return scene_spec(name).build(layout_seed)
+    """A registered scene's layout, named as its spec (a harder level's
+    generator is its easier one's, with another level)."""
+    spec = scene_spec(name)
+    return replace(spec.build(layout_seed), key=spec.key, name=spec.name)
 
 
 def sensor_of(key: str) -> dict[str, float]:
