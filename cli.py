@@ -31,7 +31,7 @@ env_app = command_group("The pybullet UAV environments (scenes A, B, C).")
 learner_app = command_group("The central learner of distributed training.")
 bench_app = command_group("Benchmarks: print figures (--json prints them as JSON, --out FILE writes them).")
 plot_app = command_group("Figures of the paper from runs and evaluations (PNG).")
-experiment_app = command_group("The paper's experiments on A, B, C: one resumable protocol.")
+experiment_app = command_group("The paper's experiments, on A, B, C and on their harder levels: resumable protocols.")
 for group, name in ((env_app, "env"), (learner_app, "learner"), (bench_app, "bench"), (plot_app, "plot"),
                     (deploy.deploy_app, "deploy"), (experiment_app, "experiment")):
     app.add_typer(group, name=name)
@@ -159,27 +159,39 @@ def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Opti
     give_result(report, as_json, out, summary)
 
 
-ExpRootOpt = typer.Option(Path("runs/paper"), "--root", help="one folder per run under here")
-BudgetOpt = typer.Option(100_000, "--budget", min=1, help="env steps every run gets (the paper: 100,000)")
+ExpRootOpt = typer.Option(None, "--root", help="one folder per run under here (default runs/PROTOCOL)")
+BudgetOpt = typer.Option(None, "--budget", min=1, help="env steps every run gets (default the protocol's: "
+                         "paper 100,000, hard 60,000)")
 RecordOpt = typer.Option(None, "--record", help="a report's results.json (the repository's: "
-                         "docs/results/paper/results.json): runs finished there count as finished here")
+                         "docs/results/PROTOCOL/results.json): runs finished there count as finished here")
+ProtocolOpt = typer.Option("paper", "--protocol", help="paper (A, B, C as the paper has them) or hard "
+                           "(A-hard and B-hard, with 95 % intervals and a verdict per claim)")
 
 
-def _record(path: Optional[Path]):
+def _protocol(name: str, root: Optional[Path], budget: Optional[int]) -> tuple[Path, int]:
+    """The run root and budget, the protocol's defaults where not given."""
+    from navctl.experiment import PROTOCOLS
+
+    if name not in PROTOCOLS:
+        fail(f"unknown protocol {name!r}; known: {', '.join(PROTOCOLS)}")
+    return root or Path("runs") / name, budget or PROTOCOLS[name].budget
+
+
+def _record(path: Optional[Path], name: str):
     from navctl.experiment import recorded
 
     if path is None:
         return {}
     try:
-        return recorded(path)
+        return recorded(path, protocol_name=name)
     except ValueError as e:
         fail(str(e))
 
 
-def _selected(only: Optional[str], group: Optional[str]):
+def _selected(name: str, only: Optional[str], group: Optional[str]):
     from navctl.experiment import protocol
 
-    runs = protocol()
+    runs = protocol(name)
     if only:
         # The order given is the order trained: a user finishing a half-done
         # run before starting the next one says so by naming it first.
@@ -187,26 +199,28 @@ def _selected(only: Optional[str], group: Optional[str]):
         names = list(dict.fromkeys(n.strip() for n in only.split(",") if n.strip()))
         unknown = [n for n in names if n not in by_name]
         if unknown:
-            fail(f"not in the protocol: {', '.join(unknown)} (see `navctl experiment plan`)")
+            fail(f"not in the {name} protocol: {', '.join(unknown)} (see `navctl experiment plan --protocol {name}`)")
         runs = [by_name[n] for n in names]
     if group:
         runs = [r for r in runs if r.group == group]
     return runs
 
 
-def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt, record: Optional[Path] = RecordOpt,
+def experiment_plan(root: Optional[Path] = ExpRootOpt, budget: Optional[int] = BudgetOpt,
+                    record: Optional[Path] = RecordOpt, name: str = ProtocolOpt,
                     as_json: bool = typer.Option(False, "--json")) -> None:
     """Every run of the protocol, with how far it has got (here, or on the
     record where this machine holds less of it)."""
     from navctl.experiment import finished, standing
 
-    recorded = _record(record)
+    root, budget = _protocol(name, root, budget)
+    recorded = _record(record, name)
     rows = []
-    for spec in _selected(None, None):
+    for spec in _selected(name, None, None):
         row, rec = standing(root, spec, recorded)
         rows.append({**row, "source": str(root if rec is None else record)})
     if as_json:
-        typer.echo(json.dumps({"root": str(root), "budget": budget, "runs": rows}, indent=2))
+        typer.echo(json.dumps({"protocol": name, "root": str(root), "budget": budget, "runs": rows}, indent=2))
         return
     typer.echo(f"{'run':<40}{'group':<10}{'trains on':<10}{'steps':>9}  tests")
     for r in rows:
@@ -214,11 +228,11 @@ def experiment_plan(root: Path = ExpRootOpt, budget: int = BudgetOpt, record: Op
         where = "" if r["source"] == str(root) else "  (on record)"
         typer.echo(f"{r['name']:<40}{r['group']:<10}{r['env']:<10}{r['steps']:>9}  {tests}{where}")
     done = sum(finished(r, budget) for r in rows)
-    typer.echo(f"{done}/{len(rows)} runs complete at a budget of {budget:,} env steps ({root}"
+    typer.echo(f"{done}/{len(rows)} runs of the {name} protocol complete at a budget of {budget:,} env steps ({root}"
                + (f", {record})" if record else ")"))
 
 
-def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
+def experiment_run(root: Optional[Path] = ExpRootOpt, budget: Optional[int] = BudgetOpt, name: str = ProtocolOpt,
                    only: Optional[str] = typer.Option(None, help="comma list of run names, trained in "
                                                       "that order"),
                    group: Optional[str] = typer.Option(None, help="main, ablation, joint or baseline"),
@@ -236,10 +250,11 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
     names it."""
     from navctl.experiment import Launcher, finished, run_all, standing, stop_after
 
-    recorded = _record(record)
+    root, budget = _protocol(name, root, budget)
+    recorded = _record(record, name)
     named = {n.strip() for n in only.split(",")} if only else set()
     specs = []
-    for spec in _selected(only, group):
+    for spec in _selected(name, only, group):
         row, rec = standing(root, spec, recorded)
         if rec is not None and finished(row, budget) and spec.name not in named:
             typer.echo(f"{spec.name}: finished on the record ({record}), skipped (--only {spec.name} reruns it)")
@@ -255,29 +270,38 @@ def experiment_run(root: Path = ExpRootOpt, budget: int = BudgetOpt,
 
 def experiment_ship(name: str = typer.Option(..., "--run", help="a single-scene training run, e.g. htaradrq-B-s0"),
                     out: Path = typer.Option(..., "--out", "-o", help="the model folder, e.g. models/htaradrq-B-cpu"),
-                    root: Path = ExpRootOpt,
+                    root: Optional[Path] = ExpRootOpt,
                     candidates: int = typer.Option(5, min=1, help="newest checkpoints to choose from"),
                     episodes: int = typer.Option(100, min=1, help="validation and test episodes")) -> None:
     """Pick a run's best recent checkpoint on validation episodes (never the
     test's), export it policy-only, test it and write EVAL.json beside it."""
     from navctl.common.algorithm.checkpoint import CheckpointError
-    from navctl.experiment import ship
+    from navctl.experiment import find_run, ship
 
+    spec = find_run(name)
     try:
-        ship(root, name, out, candidates, episodes, typer.echo)
+        ship(root or Path("runs") / (spec.protocol if spec else "paper"), name, out, candidates, episodes, typer.echo)
     except (ValueError, CheckpointError) as e:
         fail(str(e))
 
 
-def experiment_report(root: Path = ExpRootOpt, budget: int = BudgetOpt,
+def experiment_report(root: Optional[Path] = ExpRootOpt, budget: Optional[int] = BudgetOpt, name: str = ProtocolOpt,
                       out: Path = typer.Option(..., "--out", "-o", help="the report's folder (the repository's: "
-                                               "docs/results/paper)")) -> None:
-    """Fig. 5 curves, Fig. 6 bars, Tables II and III (beside the paper's),
-    unseen layouts and the joint run, from the runs that have finished."""
+                                               "docs/results/PROTOCOL)")) -> None:
+    """paper: Fig. 5 curves, Fig. 6 bars, Tables II and III (beside the
+    paper's), unseen layouts and the joint run; hard: each policy's success
+    with a 95 % interval and a verdict on each of the paper's claims; both
+    from the runs that have finished."""
     from navctl.experiment import report
 
+    root, budget = _protocol(name, root, budget)
     try:
-        r = report(root, out, budget)
+        if name == "paper":
+            r = report(root, out, budget)
+        else:
+            from navctl.claims import hard_report
+
+            r = hard_report(root, out, budget)
     except ValueError as e:
         fail(str(e))
     typer.echo(f"wrote {r['report']} ({len(r['missing'])} run(s) not finished at this budget)")

@@ -22,6 +22,13 @@ The protocol:
 - beyond the paper: one htaradrq trained on A+B+C together (actors spread
   over the scenes) and tested on each; the A-trained htaradrq tested on A
   layouts it never saw (layout seeds 1-3).
+
+A second protocol, `hard`, asks whether the paper's ordering shows where the
+scenes are not at the ceiling: on A-hard and B-hard, drq, htaradrq and its
+best measured variant with 3 seeds each, sac and taradrq with one, the
+baselines, every run trained serially (one process, `--jobs` runs several) at
+a replay ratio of 0.25; its report (navctl.claims) gives every success with
+a 95 % interval and a verdict on each claim of the paper it can test.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ import threading
 from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Callable
 
 from navctl.common import runfolder
 from navctl.common.algorithm import config
@@ -67,6 +75,13 @@ class RunSpec:
     env: str            # the scene(s) it trains on, "A,B,C" for the joint run
     seed: int
     group: str          # main, ablation, joint or baseline
+    variant: str = ""   # one of VARIANTS; "": the algorithm as the paper has it
+    protocol: str = "paper"
+
+    @property
+    def label(self) -> str:
+        """What the run's report groups it under: its algorithm, or its variant of it."""
+        return f"{self.algo}-{self.variant}" if self.variant else self.algo
 
     @property
     def trains(self) -> bool:
@@ -90,7 +105,7 @@ def _slug(algo: str) -> str:
     return algo.replace("augment+", "").replace("+", "-")
 
 
-def protocol() -> list[RunSpec]:
+def _paper_runs() -> list[RunSpec]:
     runs = []
     for env in SCENES:
         for algo in ALGOS:
@@ -102,6 +117,65 @@ def protocol() -> list[RunSpec]:
     runs.append(RunSpec("htaradrq-ABC-s0", "htaradrq", "A,B,C", 0, "joint"))
     runs += [RunSpec(f"{policy}-{env}", policy, env, 0, "baseline") for policy in BASELINES for env in SCENES]
     return runs
+
+
+# Named variants a protocol may train, as `navctl train` arguments. fast-shared is
+# the best HTARADrQ measured on B: the fast variant (one augmented view each, one
+# target trunk, bfloat16 encoder) with every sub-policy learning from all
+# transitions (docs/results.md, "What the master's choices cost on B").
+VARIANTS = {"fast-shared": ("--variant", "fast", "--set", "shared_sub_replay=true")}
+HARD_SCENES = ("A-hard", "B-hard")
+
+
+def _hard_runs() -> list[RunSpec]:
+    runs = []
+    for env in HARD_SCENES:
+        for algo, variant, seeds in (("drq", "", 3), ("htaradrq", "", 3), ("htaradrq", "fast-shared", 3),
+                                     ("sac", "", 1), ("taradrq", "", 1)):
+            label = f"{algo}-{variant}" if variant else algo
+            runs += [RunSpec(f"{label}-{env}-s{s}", algo, env, s, "main", variant, "hard") for s in range(seeds)]
+        runs += [RunSpec(f"{policy}-{env}", policy, env, 0, "baseline", protocol="hard") for policy in BASELINES]
+    return runs
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """A written-down set of runs and how every one of them trains."""
+
+    name: str
+    runs: Callable[[], list[RunSpec]]
+    budget: int                     # env steps per run, as stated in its report
+    serial: bool                    # each run one `navctl train --serial` process; else a learner and actors
+    settings: tuple[str, ...] = ()  # `--set KEY=VALUE` every run trains with
+
+    def new_run(self, spec: RunSpec) -> list[str]:
+        """What `navctl train` takes to start the run (a resumed run keeps its own)."""
+        sets = [a for kv in self.settings for a in ("--set", kv)]
+        return ["--algo", spec.algo, "--env", spec.env, "--preset", "cpu", "--seed", str(spec.seed),
+                *VARIANTS.get(spec.variant, ()), *sets]
+
+    def mode(self, spec: RunSpec, actors: int) -> list[str]:
+        """How `navctl train` runs it: one process, or at least one actor per scene."""
+        return ["--serial"] if self.serial else ["--actors", str(max(actors, len(spec.scenes)))]
+
+
+PROTOCOLS = {p.name: p for p in (
+    Protocol("paper", _paper_runs, 100_000, serial=False),
+    # ratio 0.25: the fastest measured way to a good policy on few cores (docs/performance.md)
+    Protocol("hard", _hard_runs, 60_000, serial=True, settings=("replay_ratio=0.25",)),
+)}
+
+
+def protocol(name: str = "paper") -> list[RunSpec]:
+    """The runs of a protocol (paper or hard)."""
+    if name not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {name!r}; known: {', '.join(PROTOCOLS)}")
+    return PROTOCOLS[name].runs()
+
+
+def find_run(name: str) -> RunSpec | None:
+    """A run of any protocol, by name (names never repeat across protocols)."""
+    return next((r for p in PROTOCOLS for r in protocol(p) if r.name == name), None)
 
 
 def test_file(run: Path, scene: str, layout: int) -> Path:
@@ -183,12 +257,11 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
     folder = root / spec.name
     state = progress(root, spec)
     if spec.trains and state["steps"] < budget:
-        resume = ["--resume"] if state["steps"] > 0 else ["--algo", spec.algo, "--env", spec.env, "--preset", "cpu",
-                                                           "--seed", str(spec.seed)]
+        how = PROTOCOLS[spec.protocol]
+        start = ["--resume"] if state["steps"] > 0 else how.new_run(spec)
         threads = [] if launch.threads is None else ["--threads", str(launch.threads)]
         log(f"{spec.name}: training from {state['steps']} to {budget} env steps")
-        actors = max(launch.actors, len(spec.scenes))     # at least one actor per scene
-        rc = launch("train", *resume, "--steps", str(budget), "--actors", str(actors), *threads,
+        rc = launch("train", *start, *how.mode(spec, launch.actors), "--steps", str(budget), *threads,
                     "--out", str(folder), log_file=log_file)
         if rc != 0 or progress(root, spec)["steps"] < budget:
             log(f"{spec.name}: stopped at {progress(root, spec)['steps']} steps (exit {rc}); run again to continue "
@@ -213,12 +286,13 @@ def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, job
     output is this process's; with several, each run (its own learner and
     actors) writes `ROOT/<name>.log` and its learner gets an equal share of the
     cores left after every job's actors and evaluator (navctl.common.threads:
-    each is a busy process, throttled or not). Once a run stops early (a stop,
+    each is a busy process, throttled or not; a serial run has none). Once a run stops early (a stop,
     a failure) no further run starts. True when every run finished."""
     if jobs > 1 and launch.threads is None:
         from navctl.common.threads import available_cores
 
-        busy = jobs * (launch.actors + 1)
+        serial = all(PROTOCOLS[s.protocol].serial for s in specs)   # no actors or evaluator beside a serial run
+        busy = 0 if serial else jobs * (launch.actors + 1)
         launch = replace(launch, threads=max(1, (available_cores() - busy) // jobs))
     pending: "queue.Queue[RunSpec]" = queue.Queue()
     for spec in specs:
@@ -267,9 +341,9 @@ def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = 
     from navctl.common.evaluation import run_episodes
     from navctl.common.sim.env import UAVNavEnv
 
-    spec = next((r for r in protocol() if r.name == name), None)
+    spec = find_run(name)
     if spec is None or not spec.trains or "," in spec.env:
-        raise ValueError(f"{name!r} is not a single-scene training run of the protocol")
+        raise ValueError(f"{name!r} is not a single-scene training run of a protocol")
     cks = runfolder.checkpoints(root / name)[-candidates:]
     if not cks:
         raise ValueError(f"{root / name} has no checkpoints")
@@ -293,8 +367,11 @@ def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = 
     test = fly(out, 0)
     env.close()
     steps = int(checkpoint.read_state(best)["step"])
-    doc = {"algo": spec.algo, "env": spec.env, "seed": spec.seed, "layout_seed": 0, **test.to_dict(),
-           "trained": f"navctl experiment run --only {name} (distributed, cpu preset), {steps:,} env steps",
+    doc = {"algo": spec.algo, **({"variant": spec.variant} if spec.variant else {}), "env": spec.env,
+           "seed": spec.seed, "layout_seed": 0, **test.to_dict(),
+           "trained": f"navctl experiment run --protocol {spec.protocol} --only {name} "
+                      f"({'serial' if PROTOCOLS[spec.protocol].serial else 'distributed'}, cpu preset), "
+                      f"{steps:,} env steps",
            "selected": {"from": str(best), "validation_seed": VALIDATION_SEED, "validation_success": validation},
            "command": f"navctl eval --checkpoint {out} --env {spec.env} --episodes {episodes} --seed 0"}
     doc.pop("outcomes", None)
@@ -343,13 +420,14 @@ def _number(value, what: str) -> float:
     return value
 
 
-def recorded(path: Path, budget: int | None = None) -> dict[str, Recorded]:
+def recorded(path: Path, budget: int | None = None, protocol_name: str | None = None) -> dict[str, Recorded]:
     """The runs a report wrote into `path` (its results.json), by name; {} if
     there is none. ValueError, naming what is wrong, for a file that is not
-    such a record, or (given `budget`: a report about to rewrite it) is of
-    another budget; a report never overwrites such a file. Without `budget`
-    the rows still say how far each run got, which `finished` weighs
-    against any budget."""
+    such a record, or (given `budget`, `protocol_name`: a report about to
+    rewrite it) is of another budget or protocol; a report never overwrites
+    such a file. Without `budget` the rows still say how far each run got,
+    which `finished` weighs against any budget. A record without a protocol
+    is the paper's (the first kind there was)."""
     if not path.is_file():
         return {}
     try:
@@ -359,7 +437,10 @@ def recorded(path: Path, budget: int | None = None) -> dict[str, Recorded]:
         if budget is not None and doc.get("budget") != budget:
             raise ValueError(f"it is of a budget of {doc.get('budget')!r}, not {budget:,}: report at its budget "
                              "or to another --out")
-        planned = {r.name for r in protocol()}
+        kind = doc.get("protocol", "paper")
+        if kind not in PROTOCOLS or protocol_name not in (None, kind):
+            raise ValueError(f"it is of the {kind!r} protocol, not {protocol_name!r}: report to another --out")
+        planned = {r.name for r in protocol(kind)}
         out = {}
         for row in doc["runs"]:
             name = row.get("name") if isinstance(row, dict) else None
@@ -375,6 +456,10 @@ def recorded(path: Path, budget: int | None = None) -> dict[str, Recorded]:
                     _number(test.get(k), f"{name}'s {k} on {key}")
                 if test.get("mean_collision_steps", 0) is not None:   # Table II's; None: no crash
                     _number(test.get("mean_collision_steps"), f"{name}'s mean_collision_steps on {key}")
+                if not isinstance(test.get("crash_steps", []), list):
+                    raise ValueError(f"{name}'s crash_steps on {key} is not a list")
+                for v in test.get("crash_steps", []):
+                    _number(v, f"{name}'s crash_steps on {key}")
                 tests[(scene, int(layout))] = test
             curve = doc.get("curves", {}).get(name)
             if curve is not None:
@@ -468,10 +553,58 @@ def fig5_groups(runs: list[RunSpec], state: dict[str, dict], curves: dict[str, l
         if not curves[r.name]:
             continue
         if finished(state[r.name], budget):
-            groups.setdefault(r.algo, []).append(curves[r.name])
+            groups.setdefault(r.label, []).append(curves[r.name])
         else:
             partial[f"{r.name} ({state[r.name]['steps']:,} steps, unfinished)"] = curves[r.name]
     return groups, partial
+
+
+@dataclass
+class Gathered:
+    """Every run of a protocol as a report sees it: from its folder here, or
+    from the previous report's record where this machine holds less of it."""
+
+    runs: list[RunSpec]
+    state: dict[str, dict]                           # name -> its `progress` row
+    tests: dict[str, dict[tuple[str, int], dict]]    # name -> (scene, layout) -> test
+    curves: dict[str, list | None]                   # name -> its evaluations
+    from_record: list[str]
+
+    def missing(self, budget: int) -> list[str]:
+        return [n for n, st in self.state.items() if not finished(st, budget)]
+
+    def footer(self, root: Path, budget: int) -> list[str]:
+        """The report's last lines: what is not finished, what came from the record."""
+        missing = self.missing(budget)
+        got = [f"{n} ({self.state[n]['steps']:,} steps)" if self.state[n]["steps"] else n for n in missing]
+        lines = ["", f"Not finished at this budget ({len(missing)} of {len(self.runs)}): " + (", ".join(got) or "none"),
+                 ""]
+        if self.from_record:
+            lines += [f"Taken from the record (results.json), as {root} holds less of them: "
+                      + ", ".join(self.from_record), ""]
+        return lines
+
+    def write_record(self, out: Path, protocol_name: str, budget: int) -> None:
+        doc = {"protocol": protocol_name, "budget": budget, "runs": list(self.state.values()),
+               "tests": {n: {f"{s}/{k}": d for (s, k), d in t.items()} for n, t in self.tests.items()},
+               "curves": {n: c for n, c in self.curves.items() if c is not None}}
+        write_atomic(out / "results.json", json.dumps(doc, indent=2) + "\n")
+
+
+def gather(root: Path, out: Path, protocol_name: str, budget: int) -> Gathered:
+    """The runs of a protocol for a report into `out` (see `Gathered`)."""
+    runs = protocol(protocol_name)
+    record = recorded(out / "results.json", budget, protocol_name)
+    g = Gathered(runs, {}, {}, {}, [])
+    for r in runs:
+        g.state[r.name], rec = standing(root, r, record)
+        if rec is None:
+            g.tests[r.name], g.curves[r.name] = _tests(root, r), _curve(root / r.name)
+        else:
+            g.tests[r.name], g.curves[r.name] = rec.tests, rec.curve
+            g.from_record.append(r.name)
+    out.mkdir(parents=True, exist_ok=True)
+    return g
 
 
 def report(root: Path, out: Path, budget: int) -> dict:
@@ -482,17 +615,8 @@ def report(root: Path, out: Path, budget: int) -> dict:
     recorded is taken from that record (see `recorded`)."""
     from navctl.common.figures import curves_figure, outcome_bars
 
-    runs = protocol()
-    record = recorded(out / "results.json", budget)
-    state, tests, curves, from_record = {}, {}, {}, []
-    for r in runs:
-        state[r.name], rec = standing(root, r, record)
-        if rec is None:
-            tests[r.name], curves[r.name] = _tests(root, r), _curve(root / r.name)
-        else:
-            tests[r.name], curves[r.name] = rec.tests, rec.curve
-            from_record.append(r.name)
-    out.mkdir(parents=True, exist_ok=True)
+    g = gather(root, out, "paper", budget)
+    runs, state, tests, curves = g.runs, g.state, g.tests, g.curves
     lines = [f"# Results: the paper's experiments on A, B, C (`cpu` preset, budget {budget:,} env steps)", "",
              "Paper's numbers in parentheses where the rows match (AirSim scenes, 144x256 frames, their own "
              "training budget); ours: pybullet scenes, 36x64 frames, the distributed trainer, 100 test episodes "
@@ -527,7 +651,7 @@ def report(root: Path, out: Path, budget: int) -> dict:
     if bars:
         outcome_bars(bars, out / "outcomes.png", "Fig. 6: test episodes by outcome")
         lines += ["![outcomes](outcomes.png)", ""]
-    lines += _attention(root, out, tests, {n for n in state if n not in from_record})
+    lines += _attention(root, out, tests, {n for n in state if n not in g.from_record})
 
     def mean_of(algo: str, scene: str, key: str, group: str = "main") -> tuple[float | None, int, int]:
         planned = [r for r in runs if r.algo == algo and r.env == scene and r.group in (group, *compared)]
@@ -557,14 +681,7 @@ def report(root: Path, out: Path, budget: int) -> dict:
                 lines.append(f"| {r.name} | {scene}{f' layout {layout}' if layout else ''} | "
                              f"{100 * d['success_rate']:.0f} % | {100 * d['collision_rate']:.0f} % | "
                              f"{100 * d['timeout_rate']:.0f} % |")
-    missing = [n for n, st in state.items() if not finished(st, budget)]
-    got = [f"{n} ({state[n]['steps']:,} steps)" if state[n]["steps"] else n for n in missing]
-    lines += ["", f"Not finished at this budget ({len(missing)} of {len(runs)}): " + (", ".join(got) or "none"), ""]
-    if from_record:
-        lines += [f"Taken from the record (results.json), as {root} holds less of them: " + ", ".join(from_record), ""]
+    lines += g.footer(root, budget)
     write_atomic(out / "report.md", "\n".join(lines))
-    doc = {"budget": budget, "runs": list(state.values()),
-           "tests": {n: {f"{s}/{k}": d for (s, k), d in t.items()} for n, t in tests.items()},
-           "curves": {n: c for n, c in curves.items() if c is not None}}
-    write_atomic(out / "results.json", json.dumps(doc, indent=2) + "\n")
-    return {"report": str(out / "report.md"), "missing": missing}
+    g.write_record(out, "paper", budget)
+    return {"report": str(out / "report.md"), "missing": g.missing(budget)}

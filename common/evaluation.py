@@ -40,6 +40,7 @@ class EvalResult:
     mean_return: float
     mean_steps: float
     outcomes: list[str] = field(repr=False)
+    crash_steps: list[int] = field(default_factory=list, repr=False)  # flight steps of each crash, in order
     # per crash, degrees from the heading to the obstacle touched (+ = left), and how many of
     # those lay outside the camera's horizontal view: a crash the policy could not see coming
     crash_bearings_deg: list[float] = field(default_factory=list, repr=False)
@@ -112,7 +113,7 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0,
                       timeout_rate=rate["timeout"],
                       mean_collision_steps=float(np.mean(crash_steps)) if crash_steps else None,
                       mean_return=float(np.mean(returns)), mean_steps=float(np.mean(steps)),
-                      outcomes=outcomes, crash_bearings_deg=bearings,
+                      outcomes=outcomes, crash_steps=crash_steps, crash_bearings_deg=bearings,
                       crashes_out_of_view=sum(abs(b) > env.cfg.hfov_deg / 2 for b in bearings),
                       sub_policy_share=_shares(flown, n_sub), sub_policy_share_before_crash=_shares(before_crash, n_sub),
                       sub_policy_switches=switches / episodes if flown else None)
@@ -159,6 +160,46 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def difference_interval(s1: int, n1: int, s2: int, n2: int, z: float = 1.959964) -> tuple[float, float]:
+    """The 95 % interval of the difference of two success rates, s1/n1 - s2/n2,
+    by Newcombe's hybrid score method (his method 10, from each rate's Wilson
+    interval): it keeps its coverage near 0 and 1 and with few episodes,
+    where the difference of two normal approximations does not."""
+    p1, p2 = s1 / n1, s2 / n2
+    l1, u1 = wilson_interval(s1, n1, z)
+    l2, u2 = wilson_interval(s2, n2, z)
+    d = p1 - p2
+    return (d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2),
+            d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2))
+
+
+def t_quantile(df: float, z: float = 1.959964) -> float:
+    """Student's t quantile with `df` degrees of freedom at the normal
+    quantile `z` (97.5 % by default), by the Cornish-Fisher expansion (no
+    scipy here): within 0.004 of the tables at 3 degrees of freedom, 0.001
+    from 5 on."""
+    if df < 1:
+        raise ValueError("a t quantile needs at least one degree of freedom")
+    g1 = (z ** 3 + z) / 4
+    g2 = (5 * z ** 5 + 16 * z ** 3 + 3 * z) / 96
+    g3 = (3 * z ** 7 + 19 * z ** 5 + 17 * z ** 3 - 15 * z) / 384
+    g4 = (79 * z ** 9 + 776 * z ** 7 + 1482 * z ** 5 - 1920 * z ** 3 - 945 * z) / 92160
+    return z + g1 / df + g2 / df ** 2 + g3 / df ** 3 + g4 / df ** 4
+
+
+def mean_difference_interval(a: list[float], b: list[float]) -> tuple[float, float] | None:
+    """The 95 % Welch interval of mean(a) - mean(b) (unequal variances); None
+    where either sample has fewer than two values or neither varies."""
+    if len(a) < 2 or len(b) < 2:
+        return None
+    va, vb = float(np.var(a, ddof=1)) / len(a), float(np.var(b, ddof=1)) / len(b)
+    if va + vb == 0:
+        return None
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    d, half = float(np.mean(a) - np.mean(b)), t_quantile(df) * math.sqrt(va + vb)
+    return d - half, d + half
 
 
 def summary(doc: dict[str, Any]) -> list[str]:

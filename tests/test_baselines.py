@@ -65,3 +65,23 @@ def test_success_intervals_are_wilsons_and_stay_within_zero_and_one():
     assert round(lo, 3) == 0.912 and hi == 1.0
     with pytest.raises(ValueError):
         wilson_interval(0, 0)
+
+
+def test_difference_intervals_match_newcombes_published_examples():
+    """Newcombe (1998), "Interval estimation for the difference between
+    independent proportions", method 10 on his examples (a), (b), (d); Student's
+    t against the tables; Welch's interval of a difference of means by hand."""
+    from navctl.common.evaluation import difference_interval, mean_difference_interval, t_quantile
+
+    for (s1, n1, s2, n2), published in (((56, 70, 48, 80), (0.0524, 0.3339)), ((9, 10, 3, 10), (0.1705, 0.8090)),
+                                        ((5, 56, 0, 29), (-0.0381, 0.1926))):
+        lo, hi = difference_interval(s1, n1, s2, n2)
+        assert (round(lo, 4), round(hi, 4)) == published
+    for df, table in ((3, 3.182), (5, 2.571), (10, 2.228), (30, 2.042), (120, 1.980)):
+        assert abs(t_quantile(df) - table) < (0.004 if df == 3 else 0.001)
+    with pytest.raises(ValueError):
+        t_quantile(0.5)
+    # means 12 and 10, variances 2 and 0.5 over 5 values each: se^2 = 0.4 + 0.1, df = 0.25 / (0.16/4 + 0.01/4)
+    lo, hi = mean_difference_interval([10, 12, 12, 12, 14], [9, 10, 10, 10, 11])
+    assert abs((lo + hi) / 2 - 2.0) < 1e-9 and abs((hi - lo) / 2 - t_quantile(0.25 / 0.0425) * 0.5 ** 0.5) < 1e-9
+    assert mean_difference_interval([5], [3, 4]) is None and mean_difference_interval([2, 2], [2, 2]) is None

@@ -192,6 +192,7 @@ UNSAFE_FLAGS = [  # each once let a process start unsafe, divide by zero or floo
     (["status", "--wait", "inf"], "--wait must lie in [0.5, 600]"),
     (["train", "--out", "x", "--threads", "0"], "--threads must lie in [1, 1024]"),
     (["experiment", "run", "--hours", "nan"], "--hours must lie in (0, 10000]"),
+    (["experiment", "run", "--protocol", "easy"], "unknown protocol 'easy'; known: paper, hard"),
     (["deploy", "sim-vehicle", "--vehicle", "v1", "--yaw", "nan"], "--yaw must lie in [-4, 4]"),
     (["deploy", "record", "--vehicle", "v1", "--out", "f.mcap", "--seconds", "nan"], "--seconds must lie in"),
 ]

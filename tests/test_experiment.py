@@ -32,6 +32,82 @@ def test_the_protocol_holds_the_papers_runs():
     assert not any(r.trains for r in baselines) and runs["greedy-A"].tests == runs["htaradrq-A-s0"].tests
 
 
+def test_the_hard_protocol_holds_its_runs_and_trains_each_serially_at_a_quarter_ratio():
+    from navctl.experiment import PROTOCOLS, find_run
+
+    runs = {r.name: r for r in protocol("hard")}
+    assert len(runs) == len(protocol("hard")) and not set(runs) & {r.name for r in protocol()}, "names never repeat"
+    for env in ("A-hard", "B-hard"):
+        for label, seeds in (("drq", 3), ("htaradrq", 3), ("htaradrq-fast-shared", 3), ("sac", 1), ("taradrq", 1)):
+            assert [r.seed for r in runs.values() if r.label == label and r.env == env] == list(range(seeds))
+        assert {f"greedy-{env}", f"random-{env}"} <= set(runs) and runs[f"greedy-{env}"].tests == [(env, 0)]
+    hard, spec = PROTOCOLS["hard"], runs["htaradrq-fast-shared-B-hard-s2"]
+    assert spec.algo == "htaradrq" and find_run(spec.name) == spec and find_run("sac-B-s0").protocol == "paper"
+    assert hard.new_run(spec) == ["--algo", "htaradrq", "--env", "B-hard", "--preset", "cpu", "--seed", "2",
+                                  "--variant", "fast", "--set", "shared_sub_replay=true",
+                                  "--set", "replay_ratio=0.25"]
+    assert hard.mode(spec, actors=2) == ["--serial"] and PROTOCOLS["paper"].mode(spec, actors=2) == ["--actors", "2"]
+    with pytest.raises(ValueError, match="unknown protocol 'easy'; known: paper, hard"):
+        protocol("easy")
+
+
+def test_hard_runs_train_serially_and_report_intervals_and_verdicts(tmp_path):
+    """Two tiny runs of the harder protocol, two at a time: each is one
+    `navctl train --serial` process (its variant and ratio on its start-up
+    line), and the report pools, bounds and judges what finished."""
+    root, out = tmp_path / "hard", tmp_path / "r"
+    navctl("experiment", "run", "--protocol", "hard", "--root", str(root), "--jobs", "2", "--budget", "300",
+           "--test-episodes", "4", "--only", "htaradrq-fast-shared-B-hard-s0,drq-B-hard-s0,greedy-B-hard")
+    log = (root / "htaradrq-fast-shared-B-hard-s0.log").read_text()
+    threads = max(1, available_cores() // 2)     # no actors beside a serial run
+    assert "train htaradrq on B-hard (cpu preset, fast variant" in log and "replay ratio 0.25" in log
+    assert f"serial: {threads} torch thread(s) (--threads)" in log and "actor process" not in log
+    assert json.loads((root / "htaradrq-fast-shared-B-hard-s0" / "config.json").read_text())["shared_sub_replay"]
+    navctl("experiment", "report", "--protocol", "hard", "--root", str(root), "--budget", "300", "--out", str(out))
+    text = (out / "report.md").read_text()
+    tests = {n: json.loads((root / n / "test-B-hard.json").read_text())
+             for n in ("drq-B-hard-s0", "htaradrq-fast-shared-B-hard-s0", "greedy-B-hard")}
+    from navctl.common.evaluation import difference_interval, wilson_interval
+
+    drq = tests["drq-B-hard-s0"]
+    k = round(drq["success_rate"] * 4)
+    lo, hi = wilson_interval(k, 4)
+    assert f"| drq | - | {100 * k / 4:.0f} % ({100 * lo:.0f}-{100 * hi:.0f}) [1 of 3 seeds] |" in text
+    assert len(drq["crash_steps"]) == round(drq["collision_rate"] * 4)
+    fast = round(tests["htaradrq-fast-shared-B-hard-s0"]["success_rate"] * 4)
+    lo, hi = difference_interval(fast, 4, k, 4)
+    row = next(line for line in text.splitlines() if "the fast-shared variant above DrQ" in line)
+    assert row.endswith(f"| not yet run | {100 * (fast - k) / 4:+.0f} points ({100 * lo:+.0f} to {100 * hi:+.0f}): "
+                        "**cannot be decided at this budget** |"), row   # four episodes decide nothing
+    assert "| HTARADrQ succeeds more often than DrQ | not yet run | not yet run |" in text
+    record = json.loads((out / "results.json").read_text())
+    assert record["protocol"] == "hard" and record["tests"]["drq-B-hard-s0"]["B-hard/0"]["crash_steps"] == \
+        drq["crash_steps"]
+    # the record is the hard protocol's: the paper's report never writes over it, nor reads it
+    bad = navctl("experiment", "report", "--root", str(root), "--budget", "300", "--out", str(out), check=False)
+    assert bad.returncode == 2 and "of the 'hard' protocol, not 'paper'" in bad.stderr
+    assert json.loads((out / "results.json").read_text()) == record
+    # a fresh machine reports the same from the record alone
+    navctl("experiment", "report", "--protocol", "hard", "--root", str(tmp_path / "fresh"), "--budget", "300",
+           "--out", str(out))
+    again = (out / "report.md").read_text()
+    assert again.split("## Success")[1].split("Not finished")[0] == text.split("## Success")[1].split("Not finished")[0]
+
+
+def test_claims_hold_fail_or_stay_open_by_where_the_interval_lies():
+    from navctl.claims import CLAIMS, HOLDS, OPPOSITE, UNDECIDED, Pooled, judge
+
+    success, crash = CLAIMS[0], next(c for c in CLAIMS if c.measure == "crash steps")
+    many, few = Pooled([0.9, 0.8, 0.85], 255, 300, [], 3), Pooled([0.7, 0.7, 0.75], 215, 300, [], 3)
+    assert judge(success, many, few)[1] == HOLDS and judge(success, few, many)[1] == OPPOSITE
+    assert judge(success, many, Pooled([0.84], 84, 100, [], 1))[1] == UNDECIDED
+    assert judge(success, many, None) == ("-", "not yet run")
+    long, short = Pooled([0.5], 50, 100, [40, 44, 52, 60] * 10, 1), Pooled([0.5], 50, 100, [10, 14, 12, 16] * 10, 1)
+    diff, said = judge(crash, long, short)
+    assert said == HOLDS and diff.startswith("+36.0 steps (")
+    assert "cannot be decided" in judge(crash, long, Pooled([1.0], 100, 100, [], 1))[1]
+
+
 def test_table_cells_tell_untested_from_never_crashed_and_name_missing_seeds():
     assert _cell((None, 0, 1), 81, False) == "- (81)"                   # not tested yet
     assert _cell((None, 1, 1), 81, False) == "no crash (81)"            # tested, no collision episode
@@ -155,7 +231,7 @@ def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_test
     crash = greedy["mean_collision_steps"]
     assert f"| greedy | - | {'no crash' if crash is None else f'{crash:.1f}'} | - |" in text   # Table II, no paper row
     bad = navctl("experiment", "run", "--root", str(root), "--only", "nope-A-s0", check=False)
-    assert bad.returncode == 2 and "not in the protocol" in bad.stderr
+    assert bad.returncode == 2 and "not in the paper protocol: nope-A-s0" in bad.stderr
     _a_new_machine_reports_and_runs_from_the_record(tmp_path, kept, first + 300, text)
 
 
@@ -192,7 +268,8 @@ def _a_new_machine_reports_and_runs_from_the_record(tmp_path, record, budget: in
     assert json.loads((fresh / "greedy-B" / "test-B.json").read_text())["episodes"] == 1
 
 
-@pytest.mark.parametrize("damage", ["not json", "wrong budget", "nan", "infinite", "unknown run"])
+@pytest.mark.parametrize("damage", ["not json", "another protocol", "wrong budget", "nan", "infinite",
+                                    "unknown run"])
 def test_a_damaged_record_stops_the_report_and_is_left_as_it_was(tmp_path, damage):
     out = tmp_path / "r"
     out.mkdir()
@@ -201,6 +278,7 @@ def test_a_damaged_record_stops_the_report_and_is_left_as_it_was(tmp_path, damag
             "tests": {"greedy-B": {"B/0": {"success_rate": 0.1, "collision_rate": 0.9, "timeout_rate": 0.0,
                                              "mean_collision_steps": 12.5}}}}
     text = {"not json": '{"budget": 500, "runs": [',
+            "another protocol": json.dumps({**good, "protocol": "hard"}),
             "wrong budget": json.dumps({**good, "budget": 100}),
             "nan": json.dumps(good).replace("0.1", "NaN"),
             "infinite": json.dumps(good).replace("12.5", "Infinity"),

@@ -30,8 +30,8 @@ def _room_files(room: str) -> list[Path]:
 def test_imports_point_one_way():
     """common imports none of the sides; actors and learner never import
     each other (they meet on the bus); deploy imports neither; nothing in a
-    room imports the wiring at the top (cli, local, experiment, bus_bench)."""
-    top = ("navctl.cli", "navctl.local", "navctl.experiment", "navctl.bus_bench")
+    room imports the wiring at the top (cli, local, experiment, claims, bus_bench)."""
+    top = ("navctl.cli", "navctl.local", "navctl.experiment", "navctl.claims", "navctl.bus_bench")
     forbidden = {"common": ("navctl.actors", "navctl.learner", "navctl.deploy", *top),
                  "actors": ("navctl.learner", "navctl.deploy", *top),
                  "learner": ("navctl.actors", "navctl.deploy", *top),
