@@ -390,9 +390,9 @@ def open_field(layout_seed: int = 0) -> Scene:
 # view and seen late are the rule; today's levels stay as they are
 
 
-COURSE_HARD = CourseLevel(walls=7, boxes=11, low_boxes=3, cylinders=7, poles=10, wall_thickness=(0.06, 0.12),
-                          pole_radius=(0.03, 0.06), gap=1.8)
-CORRIDOR_HARD = CorridorLevel(door_width=(1.7, 2.1), wall_thickness=0.1, pillars=8, pillar_radius=(0.08, 0.15))
+COURSE_HARD = CourseLevel(walls=9, boxes=14, low_boxes=3, cylinders=10, poles=16, wall_thickness=(0.06, 0.12),
+                          pole_radius=(0.025, 0.05), gap=1.6)
+CORRIDOR_HARD = CorridorLevel(door_width=(1.8, 2.3), wall_thickness=0.1, pillars=6, pillar_radius=(0.08, 0.15))
 PLANT_HARD = PlantLevel(tanks=4, racks=7, fences=6, gap=1.8)
 REAL_SENSOR = {"max_range": 6.0, "depth_noise": 0.02, "depth_dropout": 0.03}
 
