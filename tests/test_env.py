@@ -350,7 +350,7 @@ def test_a_harder_level_is_denser_thinner_and_flown_with_a_real_sensor(make_env)
         for seed in range(4):
             easy, hard = build_scene(key, seed), build_scene(f"{key}-hard", seed)
             assert hard.key == f"{key}-hard" and hard.size == easy.size
-            assert len(hard.obstacles) > len(easy.obstacles) or (key, seed) == ("A", 2)
+            assert len(hard.obstacles) > len(easy.obstacles)
 
     def thinnest(scene, kind) -> float:
         return min(min(o.half[:2]) if kind is Box else o.radius for o in scene.obstacles if isinstance(o, kind))

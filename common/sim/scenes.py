@@ -323,6 +323,8 @@ class PlantLevel:
     tanks: int = 5
     racks: int = 4
     fences: int = 2
+    posts: int = 0                    # thin lamp posts and pylons, placed last (the others keep their places)
+    post_radius: tuple[float, float] = (0.04, 0.08)
     gap: float = 2.6                  # m, the narrowest passage between two structures
 
 
@@ -368,6 +370,11 @@ def power_plant(layout_seed: int = 0, level: PlantLevel = PlantLevel()) -> Scene
         xy = place(rng, math.hypot(bx, by), taken, half, gap)
         if xy:
             obstacles.append(Box((xy[0], xy[1], 1.6), (bx, by, 1.6), rng.uniform(0, math.pi), OLIVE))
+    for _ in range(level.posts):
+        r = rng.uniform(*level.post_radius)
+        xy = place(rng, r, taken, half, gap)
+        if xy:
+            obstacles.append(Cylinder((xy[0], xy[1], 2.5), r, 5.0, color=STEEL))
     return Scene("C", "PowerPlant", size, tuple(obstacles), max_steps=300, layout_seed=layout_seed)
 
 
@@ -393,7 +400,7 @@ def open_field(layout_seed: int = 0) -> Scene:
 COURSE_HARD = CourseLevel(walls=9, boxes=14, low_boxes=3, cylinders=10, poles=16, wall_thickness=(0.06, 0.12),
                           pole_radius=(0.025, 0.05), gap=1.6)
 CORRIDOR_HARD = CorridorLevel(door_width=(1.8, 2.3), wall_thickness=0.1, pillars=6, pillar_radius=(0.08, 0.15))
-PLANT_HARD = PlantLevel(tanks=4, racks=7, fences=6, gap=1.8)
+PLANT_HARD = PlantLevel(tanks=6, racks=8, fences=8, posts=24, post_radius=(0.03, 0.06), gap=1.6)
 REAL_SENSOR = {"max_range": 6.0, "depth_noise": 0.02, "depth_dropout": 0.03}
 
 
