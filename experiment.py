@@ -81,7 +81,7 @@ class RunSpec:
     @property
     def label(self) -> str:
         """What the run's report groups it under: its algorithm, or its variant of it."""
-        return f"{self.algo}-{self.variant}" if self.variant else self.algo
+        return _label(self.algo, self.variant)
 
     @property
     def trains(self) -> bool:
@@ -99,6 +99,10 @@ class RunSpec:
                                                                                ("baseline", "greedy")):
             scenes += [("A", k) for k in UNSEEN_LAYOUTS]
         return scenes
+
+
+def _label(algo: str, variant: str) -> str:
+    return f"{algo}-{variant}" if variant else algo
 
 
 def _slug(algo: str) -> str:
@@ -132,8 +136,8 @@ def _hard_runs() -> list[RunSpec]:
     for env in HARD_SCENES:
         for algo, variant, seeds in (("drq", "", 3), ("htaradrq", "", 3), ("htaradrq", "fast-shared", 3),
                                      ("sac", "", 1), ("taradrq", "", 1)):
-            label = f"{algo}-{variant}" if variant else algo
-            runs += [RunSpec(f"{label}-{env}-s{s}", algo, env, s, "main", variant, "hard") for s in range(seeds)]
+            runs += [RunSpec(f"{_label(algo, variant)}-{env}-s{s}", algo, env, s, "main", variant, "hard")
+                     for s in range(seeds)]
         runs += [RunSpec(f"{policy}-{env}", policy, env, 0, "baseline", protocol="hard") for policy in BASELINES]
     return runs
 
@@ -286,8 +290,9 @@ def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, job
     output is this process's; with several, each run (its own learner and
     actors) writes `ROOT/<name>.log` and its learner gets an equal share of the
     cores left after every job's actors and evaluator (navctl.common.threads:
-    each is a busy process, throttled or not; a serial run has none). Once a run stops early (a stop,
-    a failure) no further run starts. True when every run finished."""
+    each is a busy process, throttled or not; a serial run has none). Once a
+    run stops early (a stop, a failure) no further run starts. True when
+    every run finished."""
     if jobs > 1 and launch.threads is None:
         from navctl.common.threads import available_cores
 
