@@ -153,10 +153,12 @@ class Protocol:
     settings: tuple[str, ...] = ()  # `--set KEY=VALUE` every run trains with
 
     def new_run(self, spec: RunSpec) -> list[str]:
-        """What `navctl train` takes to start the run (a resumed run keeps its own)."""
+        """What `navctl train` takes to start the run (a resumed run keeps its
+        own): the protocol's settings, then the variant's, which win where both
+        set a key (the last --set of a key counts)."""
         sets = [a for kv in self.settings for a in ("--set", kv)]
         return ["--algo", spec.algo, "--env", spec.env, "--preset", "cpu", "--seed", str(spec.seed),
-                *VARIANTS.get(spec.variant, ()), *sets]
+                *sets, *VARIANTS.get(spec.variant, ())]
 
     def mode(self, spec: RunSpec, actors: int) -> list[str]:
         """How `navctl train` runs it: one process, or at least one actor per scene."""

@@ -44,8 +44,7 @@ def test_the_hard_protocol_holds_its_runs_and_trains_each_serially_at_a_quarter_
     hard, spec = PROTOCOLS["hard"], runs["htaradrq-fast-shared-B-hard-s2"]
     assert spec.algo == "htaradrq" and find_run(spec.name) == spec and find_run("sac-B-s0").protocol == "paper"
     assert hard.new_run(spec) == ["--algo", "htaradrq", "--env", "B-hard", "--preset", "cpu", "--seed", "2",
-                                  "--variant", "fast", "--set", "shared_sub_replay=true",
-                                  "--set", "replay_ratio=0.25"]
+                                  "--set", "replay_ratio=0.25", "--variant", "fast", "--set", "shared_sub_replay=true"]
     assert hard.mode(spec, actors=2) == ["--serial"] and PROTOCOLS["paper"].mode(spec, actors=2) == ["--actors", "2"]
     with pytest.raises(ValueError, match="unknown protocol 'easy'; known: paper, hard"):
         protocol("easy")
