@@ -45,8 +45,11 @@ CLAIMS = (
     Claim("Table II", "HTARADrQ's crashing episodes fly longer than TARADrQ's", "htaradrq", "taradrq",
           "crash steps"),
     Claim("Table II", "DrQ's crashing episodes fly longer than SAC's", "drq", "sac", "crash steps"),
-    Claim("navctl", "the fast-shared variant above the paper's HTARADrQ", "htaradrq-fast-shared", "htaradrq"),
-    Claim("navctl", "the fast-shared variant above DrQ", "htaradrq-fast-shared", "drq"),
+    Claim("navctl", "fast-shared above the paper's HTARADrQ (the same updates)", "htaradrq-fast-shared", "htaradrq"),
+    Claim("navctl", "three times the updates pay: fast-shared-x3 above fast-shared", "htaradrq-fast-shared-x3",
+          "htaradrq-fast-shared"),
+    Claim("navctl", "fast-shared-x3 above DrQ (each sub-policy updated as DrQ is)", "htaradrq-fast-shared-x3", "drq"),
+    Claim("navctl", "fast-shared-x3 above the paper's HTARADrQ", "htaradrq-fast-shared-x3", "htaradrq"),
 )
 
 HOLDS, OPPOSITE, UNDECIDED = "holds", "does not hold (the opposite order)", "cannot be decided at this budget"

@@ -25,10 +25,11 @@ The protocol:
 
 A second protocol, `hard`, asks whether the paper's ordering shows where the
 scenes are not at the ceiling: on A-hard and B-hard, drq, htaradrq and its
-best measured variant with 3 seeds each, sac and taradrq with one, the
-baselines, every run trained serially (one process, `--jobs` runs several) at
-a replay ratio of 0.25; its report (navctl.claims) gives every success with
-a 95 % interval and a verdict on each claim of the paper it can test.
+best measured variant with 3 seeds each, sac, taradrq and the variant at
+the others' update count with one, the baselines, every run trained serially
+(one process, `--jobs` runs several) at a replay ratio of 0.25; its report
+(navctl.claims) gives every success with a 95 % interval and a verdict on
+each claim of the paper it can test.
 """
 
 from __future__ import annotations
@@ -123,19 +124,24 @@ def _paper_runs() -> list[RunSpec]:
     return runs
 
 
-# Named variants a protocol may train, as `navctl train` arguments. fast-shared is
-# the best HTARADrQ measured on B: the fast variant (one augmented view each, one
-# target trunk, bfloat16 encoder) with every sub-policy learning from all
-# transitions (docs/results.md, "What the master's choices cost on B").
-VARIANTS = {"fast-shared": ("--variant", "fast", "--set", "shared_sub_replay=true")}
+# Named variants a protocol may train, as `navctl train` arguments (after the
+# protocol's own, so theirs win). fast-shared: the fast variant (one augmented
+# view each, one target trunk, bfloat16 encoder) with every sub-policy learning
+# from all transitions, the best HTARADrQ measured on B at a ratio of 0.25
+# (docs/results.md, "What the master's choices cost on B"). fast-shared-x3: the
+# same with three times the updates, so each of its M = 3 sub-policies is
+# updated as often per env step as DrQ's one network at the harder protocol's
+# 0.25: at the same total it was starved (docs/results.md, "The harder levels").
+VARIANTS = {"fast-shared": ("--variant", "fast", "--set", "shared_sub_replay=true"),
+            "fast-shared-x3": ("--variant", "fast", "--set", "shared_sub_replay=true", "--set", "replay_ratio=0.75")}
 HARD_SCENES = ("A-hard", "B-hard")
 
 
 def _hard_runs() -> list[RunSpec]:
     runs = []
     for env in HARD_SCENES:
-        for algo, variant, seeds in (("drq", "", 3), ("htaradrq", "", 3), ("htaradrq", "fast-shared", 3),
-                                     ("sac", "", 1), ("taradrq", "", 1)):
+        for algo, variant, seeds in (("drq", "", 3), ("htaradrq", "", 3), ("htaradrq", "fast-shared-x3", 3),
+                                     ("htaradrq", "fast-shared", 1), ("sac", "", 1), ("taradrq", "", 1)):
             runs += [RunSpec(f"{_label(algo, variant)}-{env}-s{s}", algo, env, s, "main", variant, "hard")
                      for s in range(seeds)]
         runs += [RunSpec(f"{policy}-{env}", policy, env, 0, "baseline", protocol="hard") for policy in BASELINES]
