@@ -19,8 +19,8 @@ from pathlib import Path
 
 from navctl.common.evaluation import difference_interval, mean_difference_interval, wilson_interval
 from navctl.common.files import write_atomic
-from navctl.experiment import (BASELINES, HARD_SCENES, PROTOCOLS, TEST_EPISODES, Gathered, fig5_groups, finished,
-                               gather)
+from navctl.experiment import (BASELINES, HARD_SCENES, PROTOCOLS, TEST_EPISODES, VARIANTS, Gathered, fig5_groups,
+                               finished, gather)
 
 
 @dataclass(frozen=True)
@@ -129,11 +129,13 @@ def hard_report(root: Path, out: Path, budget: int) -> dict:
     labels = list(dict.fromkeys(r.label for r in g.runs))
     table = {(label, s): pooled(g, budget, label, s) for label in labels for s in HARD_SCENES}
     flown = sorted({d["episodes"] for t in g.tests.values() for d in t.values()}) or [TEST_EPISODES]
+    variants = "; ".join(f"{name}: `{' '.join(args)}`" for name, args in VARIANTS.items())
     lines = [f"# Results: the harder levels (`cpu` preset, budget {budget:,} env steps)", "",
-             f"Every run trained by `navctl train --serial` at {', '.join(hard.settings)}; final test: "
+             f"Every run trained by `navctl train --serial` at {', '.join(hard.settings)}, a variant with its own "
+             f"arguments after these ({variants}); final test: "
              f"{' or '.join(map(str, flown))} episodes per scene with random start and goal (test seed 0, the same "
              "episodes for every policy). Success is "
-             "pooled over the seeds finished, with its 95 % Wilson interval; each seed's own figure in brackets. "
+             "pooled over the seeds finished, with its 95 % Wilson interval and each seed's own figure. "
              "A claim holds where the 95 % interval of the difference (Newcombe's score method for success, "
              "Welch's for crash steps) lies above zero, does not hold where it lies below, and cannot be decided "
              "where it straddles zero. Pooling counts episodes, not seeds: the interval does not include how "
