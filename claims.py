@@ -46,6 +46,7 @@ CLAIMS = (
           "crash steps"),
     Claim("Table II", "DrQ's crashing episodes fly longer than SAC's", "drq", "sac", "crash steps"),
     Claim("navctl", "fast-shared above the paper's HTARADrQ (the same updates)", "htaradrq-fast-shared", "htaradrq"),
+    Claim("navctl", "fast-shared above DrQ (the same updates)", "htaradrq-fast-shared", "drq"),
     Claim("navctl", "three times the updates pay: fast-shared-x3 above fast-shared", "htaradrq-fast-shared-x3",
           "htaradrq-fast-shared"),
     Claim("navctl", "fast-shared-x3 above DrQ (each sub-policy updated as DrQ is)", "htaradrq-fast-shared-x3", "drq"),
