@@ -25,9 +25,9 @@ from navctl.experiment import (BASELINES, HARD_SCENES, PROTOCOLS, TEST_EPISODES,
 
 @dataclass(frozen=True)
 class Claim:
-    """"`better` above `worse`" in `measure`: success (the test's success
-    rate) or crash steps (Table II: flight steps of the episodes that crash,
-    longer meaning the policy avoids obstacles for longer)."""
+    """A claim that `better` lies above `worse` in `measure`: success (the
+    test's success rate) or crash steps (Table II: flight steps of the
+    episodes that crash, longer meaning the policy avoids obstacles longer)."""
 
     where: str
     text: str
@@ -160,15 +160,13 @@ def hard_report(root: Path, out: Path, budget: int) -> dict:
               for label in labels]
     lines += ["", "## The paper's claims", "", "| where | claim | " + " | ".join(HARD_SCENES) + " |",
               "|---|---|" + "---|" * len(HARD_SCENES)]
-    verdicts = {}
     for c in CLAIMS:
         cells = []
         for s in HARD_SCENES:
             diff, said = judge(c, table[c.better, s], table[c.worse, s])
-            verdicts[f"{c.text} / {s}"] = said
             cells.append(f"{diff}: **{said}**" if diff != "-" else said)
         lines.append(f"| {c.where} | {c.text} | " + " | ".join(cells) + " |")
     lines += g.footer(root, budget)
     write_atomic(out / "report.md", "\n".join(lines))
     g.write_record(out, "hard", budget)
-    return {"report": str(out / "report.md"), "missing": g.missing(budget), "verdicts": verdicts}
+    return {"report": str(out / "report.md"), "missing": g.missing(budget)}
