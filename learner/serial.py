@@ -4,7 +4,8 @@ Per env step (navctl.common.algorithm.rollout): the agent acts (random in the se
 phase), the transition goes to the active sub-policy's ring, that sub-policy
 is updated `replay_ratio` times (on average: 0.25 is one update every fourth
 step); finished N-step segments go to the master ring (Eq. 8). At
-each episode end the master is updated 30 times. Evaluation (deterministic policy, greedy master) every `eval_every`
+each episode end the master is updated 30 times (Table I), or `master_ratio`
+times per segment the episode added. Evaluation (deterministic policy, greedy master) every `eval_every`
 steps on its own env instance; checkpoints at the first episode end after
 every `checkpoint_every` steps and at the end, so a resumed run starts a fresh
 episode with exactly the saved counters.
@@ -60,6 +61,7 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
         metrics.progress(c.env_steps, c.episodes, sum(c.sub_updates), algo.epsilon(), algo.data_shares())
 
     credit = state.get("update_credit", 0.0)  # updates owed, `replay_ratio` more after each step
+    master_credit = state.get("master_credit", 0.0)  # master updates owed (TrainConfig.master_owed)
 
     def after_step(d) -> None:
         nonlocal next_eval, credit
@@ -77,12 +79,17 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
             progress()
 
     def saved() -> dict:
-        return {"agent_rng": agent.rng.bit_generator.state, "next_eval": next_eval, "update_credit": credit}
+        return {"agent_rng": agent.rng.bit_generator.state, "next_eval": next_eval, "update_credit": credit,
+                "master_credit": master_credit}
 
     while c.env_steps < cfg.total_steps and not stop():
+        segments = algo.replay.master.added if algo.replay.master is not None else 0
         ep = run_episode(env, agent, algo.replay, seed * 1_000_003 + c.episodes, mode, after_step)
         if cfg.algo.hierarchical and c.env_steps >= cfg.seed_steps:
-            metrics.add_update(algo.update_master(cfg.master_updates))
+            master_credit += cfg.master_owed(1, algo.replay.master.added - segments)
+            times = int(master_credit)
+            master_credit -= times
+            metrics.add_update(algo.update_master(times))
         c.episodes += 1
         metrics.episode(c.env_steps, c.episodes, ep.ret, ep.info["outcome"], ep.info["step"])
         if c.env_steps >= next_ckpt or c.env_steps >= cfg.total_steps:

@@ -116,6 +116,7 @@ class Learner:
         self.queued_by_actor: dict[str, int] = {}  # batches in the inbox per actor id
         self.queued_lock = threading.Lock()
         self.learning_episode_ends = 0  # episode ends after the seed phase (written by the inserter only)
+        self.learning_segments = 0  # master transitions after the seed phase (likewise)
         self.overflow = 0
         self.rejections = P.Rejections(log)
         self.lag_ema = 0.0
@@ -200,7 +201,7 @@ class Learner:
             while not self.limiter.may_insert(*self._since_start()) and not self.stop.is_set():
                 time.sleep(0.002)
             with algo.lock:
-                ends = self.ingest.counts.episode_ends
+                ends, segments = self.ingest.counts.episode_ends, self.ingest.counts.master_transitions
                 try:
                     added = self.ingest.insert(msg, c.version)
                 except P.ProtocolError as e:  # refused whole: a sequence leap, no room for another actor
@@ -217,8 +218,9 @@ class Learner:
                 if left:
                     self.queued_by_actor[msg.actor] = left
             c.episodes += ends
-            if c.env_steps >= self.cfg.seed_steps:
-                self.learning_episode_ends += ends  # Algorithm 1: 30 master updates each
+            if c.env_steps >= self.cfg.seed_steps:  # what the master's updates are owed for
+                self.learning_episode_ends += ends
+                self.learning_segments += self.ingest.counts.master_transitions - segments
             c.env_steps += added
             if added:
                 self.lag_ema = 0.95 * self.lag_ema + 0.05 * (c.version - msg.policy_version)
@@ -236,8 +238,8 @@ class Learner:
                     if algo.update_sub(int(k)) is not None:
                         did = True
                         break
-            owed = self.learning_episode_ends * cfg.master_updates - master_done
-            if owed > 0 and algo.update_master(1) is not None:
+            owed = cfg.master_owed(self.learning_episode_ends, self.learning_segments) - master_done
+            if owed >= 1 and algo.update_master(1) is not None:
                 master_done += 1
                 did = True
             if c.version - last_published >= self.opts.publish_every:

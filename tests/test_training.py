@@ -399,3 +399,27 @@ def test_train_records_show_who_flew_and_a_shared_replay_balances_the_updates(tm
     records = [json.loads(x) for x in (tmp_path / "h" / "metrics.jsonl").read_text().splitlines()]
     train = [r for r in records if r["kind"] == "train"]
     assert train[-1]["sub_transitions"] == flown
+
+
+@pytest.mark.parametrize("sets, per_episode", [({}, lambda segments: 30),
+                                               ({"master_ratio": 0.5}, lambda segments: 0.5 * segments)])
+def test_the_master_is_updated_per_episode_end_or_per_segment(tmp_path, sets, per_episode):
+    """Table I's 30 master updates at each episode end after the seed phase,
+    or `master_ratio` per N-step segment those episodes added (fractions
+    carried over, also through a resume)."""
+    run = tmp_path / "run"
+    cfg = quick("htaradrq", total_steps=200, **sets)
+    train_serial(cfg, "open", run, seed=0, log=quiet)
+    cont = train_serial(type(cfg).from_dict({**cfg.to_dict(), "total_steps": 330}), "open", run, seed=0,
+                        resume=True, log=quiet)
+    records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    learning = [r for r in records if r["kind"] == "episode" and r["step"] >= 80]
+    owed = sum(per_episode(-(-r["length"] // cfg.sub_steps)) for r in learning)
+    assert len(learning) > 5 and cont.counters.master_updates == int(owed)
+    assert checkpoint.config_of(run).master_ratio == sets.get("master_ratio", 0.0)
+
+
+@pytest.mark.parametrize("bad", ["-1", "nan", "inf", "1e9"])
+def test_a_master_ratio_no_one_would_mean_is_refused(bad):
+    with pytest.raises(ValueError, match="master_ratio must be"):
+        preset("cpu", "htaradrq", master_ratio=float(bad))

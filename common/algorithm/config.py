@@ -167,7 +167,11 @@ class TrainConfig:
     master_capacity: int = 20_000
     n_sub_policies: int = 3              # M
     sub_steps: int = 5                   # N: env steps per master decision
-    master_updates: int = 30             # master updates at each episode end
+    master_updates: int = 30             # master updates at each episode end (Table I)
+    # master updates per master transition (finished N-step segment) instead, like replay_ratio:
+    # Table I's 30 per episode end are ~10 per transition on 15-step episodes, ~85 % of a run's
+    # update time (docs/performance.md, "The master's schedule"); 0: Table I's schedule
+    master_ratio: float = 0.0
     # every sub-policy samples the transitions all of them flew, its updates one M-th of the run's:
     # SAC is off-policy, and the paper's own rings leave each about a third of the data
     # (docs/results.md, "How the hierarchy splits the data")
@@ -203,6 +207,9 @@ class TrainConfig:
             raise ValueError("gamma and tau must be <= 1, and 0 <= eps_end <= eps_start <= 1")
         if self.master_keep_margin < 0:
             raise ValueError(f"master_keep_margin must be >= 0, got {self.master_keep_margin!r}")
+        if self.master_ratio < 0 or self.master_ratio > MAX_REPLAY_RATIO:
+            raise ValueError(f"master_ratio must be in [0, {MAX_REPLAY_RATIO:g}] updates per master transition, "
+                             f"got {self.master_ratio!r}")
         if self.replay_ratio > MAX_REPLAY_RATIO:
             raise ValueError(f"replay_ratio must be <= {MAX_REPLAY_RATIO:g} updates per env step, "
                              f"got {self.replay_ratio!r}")
@@ -217,6 +224,14 @@ class TrainConfig:
         if h < 1 or w < 1:
             raise ValueError(f"{self.height}x{self.width} frames are too small for conv strides "
                              f"{tuple(self.net.strides)}")
+
+    def master_owed(self, episode_ends: int, master_transitions: int) -> float:
+        """Master updates owed for this much experience after the seed phase:
+        `master_ratio` per master transition where set, else `master_updates`
+        per episode end."""
+        if self.master_ratio > 0:
+            return self.master_ratio * master_transitions
+        return float(self.master_updates * episode_ends)
 
     @property
     def effective_k(self) -> int:
