@@ -132,8 +132,14 @@ def _paper_runs() -> list[RunSpec]:
 # same with three times the updates, so each of its M = 3 sub-policies is
 # updated as often per env step as DrQ's one network at the harder protocol's
 # 0.25: at the same total it was starved (docs/results.md, "The harder levels").
-VARIANTS = {"fast-shared": ("--variant", "fast", "--set", "shared_sub_replay=true"),
-            "fast-shared-x3": ("--variant", "fast", "--set", "shared_sub_replay=true", "--set", "replay_ratio=0.75")}
+# fast-shared-x3-m1: that with one master update per master decision
+# (`master_ratio=1`) instead of Table I's 30 per episode end, which on these
+# scenes' short episodes take most of a run's time (docs/performance.md,
+# "The master's schedule").
+_FAST_SHARED = ("--variant", "fast", "--set", "shared_sub_replay=true")
+VARIANTS = {"fast-shared": _FAST_SHARED,
+            "fast-shared-x3": (*_FAST_SHARED, "--set", "replay_ratio=0.75"),
+            "fast-shared-x3-m1": (*_FAST_SHARED, "--set", "replay_ratio=0.75", "--set", "master_ratio=1")}
 HARD_SCENES = ("A-hard", "B-hard")
 
 
@@ -141,7 +147,8 @@ def _hard_runs() -> list[RunSpec]:
     runs = []
     for env in HARD_SCENES:
         for algo, variant, seeds in (("drq", "", 3), ("htaradrq", "", 3), ("htaradrq", "fast-shared-x3", 3),
-                                     ("htaradrq", "fast-shared", 1), ("sac", "", 1), ("taradrq", "", 1)):
+                                     ("htaradrq", "fast-shared", 1), ("htaradrq", "fast-shared-x3-m1", 1),
+                                     ("sac", "", 1), ("taradrq", "", 1)):
             runs += [RunSpec(f"{_label(algo, variant)}-{env}-s{s}", algo, env, s, "main", variant, "hard")
                      for s in range(seeds)]
         runs += [RunSpec(f"{policy}-{env}", policy, env, 0, "baseline", protocol="hard") for policy in BASELINES]
