@@ -86,8 +86,9 @@ def train(algo: str = AlgoOpt,
     from navctl.common.algorithm.config import variant_of
 
     typer.echo(f"train {cfg.algo.name} on {env} ({preset} preset, {variant_of(cfg)} variant, {cfg.height}x"
-               f"{cfg.width}, batch {cfg.batch_size}, replay ratio {cfg.replay_ratio:g}) for {cfg.total_steps} "
-               f"steps -> {out}"
+               f"{cfg.width}, batch {cfg.batch_size}, replay ratio {cfg.replay_ratio:g}"
+               + (f", master ratio {cfg.master_ratio:g}" if cfg.algo.hierarchical and cfg.master_ratio else "")
+               + f") for {cfg.total_steps} steps -> {out}"
                + ("" if serial else f" with {actors} actor process(es)"))
     torch_threads("serial" if serial else "learner", 0 if serial else busy_beside_learner(actors, len(set(envs))), threads)
     check_device(device)
@@ -268,13 +269,15 @@ def experiment_run(root: Optional[Path] = ExpRootOpt, budget: Optional[int] = Bu
         raise typer.Exit(1)
 
 
-def experiment_ship(name: str = typer.Option(..., "--run", help="a single-scene training run, e.g. htaradrq-B-s0"),
+def experiment_ship(name: str = typer.Option(..., "--run", help="a single-scene training run: a protocol's "
+                                             "(e.g. htaradrq-B-s0) or any run folder under --root"),
                     out: Path = typer.Option(..., "--out", "-o", help="the model folder, e.g. models/htaradrq-B-cpu"),
                     root: Optional[Path] = ExpRootOpt,
                     candidates: int = typer.Option(5, min=1, help="newest checkpoints to choose from"),
                     episodes: int = typer.Option(100, min=1, help="validation and test episodes")) -> None:
     """Pick a run's best recent checkpoint on validation episodes (never the
-    test's), export it policy-only, test it and write EVAL.json beside it."""
+    test's), export it policy-only, test it and write EVAL.json beside it
+    (with the run's algorithm, variant and how it was trained)."""
     from navctl.common.algorithm.checkpoint import CheckpointError
     from navctl.experiment import find_run, ship
 

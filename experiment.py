@@ -351,19 +351,45 @@ def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, job
 VALIDATION_SEED = 5_000_000  # apart from the test (seeds 0..), evaluations (10,000,000..) and training (random)
 
 
+def _shipped_from(folder: Path, name: str) -> tuple[dict, str]:
+    """What a model's record says of the run it comes from: algo, variant,
+    scene and seed, and how it was trained (a protocol's command, or for any
+    other run folder the `navctl train` arguments that rebuild its config)."""
+    from navctl.common.algorithm import checkpoint
+    from navctl.common.algorithm.config import train_arguments, variant_of
+
+    spec = find_run(name)
+    if spec is not None:
+        if not spec.trains or "," in spec.env:
+            raise ValueError(f"{name!r} is not a single-scene training run of a protocol")
+        mode = "serial" if PROTOCOLS[spec.protocol].serial else "distributed"
+        return ({"algo": spec.algo, **({"variant": spec.variant} if spec.variant else {}), "env": spec.env,
+                 "seed": spec.seed}, f"navctl experiment run --protocol {spec.protocol} --only {name} ({mode}, cpu preset)")
+    if not runfolder.holds_run(folder):
+        raise ValueError(f"{name!r} is no run of a protocol, and {folder} holds no run")
+    meta, cfg = runfolder.read(folder), checkpoint.config_of(folder)
+    if "," in meta.env:
+        raise ValueError(f"{folder} trained on several scenes ({meta.env}): ship a single-scene run")
+    variant = variant_of(cfg)
+    return ({"algo": cfg.algo.name, **({"variant": variant} if variant != "paper" else {}), "env": meta.env,
+             "seed": meta.seed},
+            " ".join(["navctl train", *(["--serial"] if meta.mode == "serial" else []), "--algo", cfg.algo.name,
+                      "--env", meta.env, "--seed", str(meta.seed), *train_arguments(cfg),
+                      "--steps", str(cfg.total_steps)]))
+
+
 def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = TEST_EPISODES, log=print) -> dict:
-    """The policy of run `name` that goes into models/: the best of its newest
-    `candidates` checkpoints on `episodes` validation episodes (so the choice
-    never sees the test), exported policy-only to `out`, then tested on the
-    protocol's test episodes (seed 0) with the figure in `out/EVAL.json`."""
+    """The policy of run `name` (a protocol's, or any run folder under
+    `root`) that goes into models/: the best of its newest `candidates`
+    checkpoints on `episodes` validation episodes (so the choice never sees
+    the test), exported policy-only to `out`, then tested on the protocol's
+    test episodes (seed 0) with the figure in `out/EVAL.json`."""
     from navctl.common.algorithm import checkpoint
     from navctl.common.algorithm.agent import AgentPolicy
     from navctl.common.evaluation import run_episodes
     from navctl.common.sim.env import UAVNavEnv
 
-    spec = find_run(name)
-    if spec is None or not spec.trains or "," in spec.env:
-        raise ValueError(f"{name!r} is not a single-scene training run of a protocol")
+    run, how = _shipped_from(root / name, name)
     cks = runfolder.checkpoints(root / name)[-candidates:]
     if not cks:
         raise ValueError(f"{root / name} has no checkpoints")
@@ -372,7 +398,7 @@ def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = 
             raise ValueError(f"{out} holds something other than a shipped model: choose another --out")
         shutil.rmtree(out / runfolder.CHECKPOINTS, ignore_errors=True)  # replacing a shipped model
     cfg = checkpoint.config_of(cks[-1])
-    env = UAVNavEnv(spec.env, height=cfg.height, width=cfg.width)
+    env = UAVNavEnv(run["env"], height=cfg.height, width=cfg.width)
 
     def fly(ck: Path, seed: int):
         return run_episodes(env, AgentPolicy(checkpoint.load_agent(ck, seed=seed)), episodes, seed)
@@ -387,13 +413,9 @@ def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = 
     test = fly(out, 0)
     env.close()
     steps = int(checkpoint.read_state(best)["step"])
-    doc = {"algo": spec.algo, **({"variant": spec.variant} if spec.variant else {}), "env": spec.env,
-           "seed": spec.seed, "layout_seed": 0, **test.to_dict(),
-           "trained": f"navctl experiment run --protocol {spec.protocol} --only {name} "
-                      f"({'serial' if PROTOCOLS[spec.protocol].serial else 'distributed'}, cpu preset), "
-                      f"{steps:,} env steps",
+    doc = {**run, "layout_seed": 0, **test.to_dict(), "trained": f"{how}, {steps:,} env steps",
            "selected": {"from": str(best), "validation_seed": VALIDATION_SEED, "validation_success": validation},
-           "command": f"navctl eval --checkpoint {out} --env {spec.env} --episodes {episodes} --seed 0"}
+           "command": f"navctl eval --checkpoint {out} --env {run['env']} --episodes {episodes} --seed 0"}
     doc.pop("outcomes", None)
     write_atomic(out / "EVAL.json", json.dumps(doc, indent=2) + "\n")
     log(f"{name}: shipped {best.name} as {shipped}: {test.success_rate:.0%} on the {episodes} test episodes")

@@ -315,6 +315,25 @@ def test_older_configs_update_every_becomes_the_replay_ratio():
         TrainConfig.from_dict({**d, "update_every": 0})
 
 
+@pytest.mark.parametrize("cfg", [
+    preset("cpu", "htaradrq", "fast", shared_sub_replay=True, replay_ratio=0.75, master_ratio=1.0),
+    preset("paper", "drq"),
+    preset("cpu", "augment+hierarchical", net={"strides": [2, 1, 1, 1]}, aug_targets=1, total_steps=500),
+    preset("paper", "sac", height=36, width=64)])
+def test_train_arguments_rebuild_the_config(cfg):
+    """What a shipped model's record says it was trained with gives that
+    config back, through `--set`'s own parsing."""
+    from navctl.common.algorithm.config import parse_sets, train_arguments
+
+    args = train_arguments(cfg)
+    opts = dict(zip(args[0::2], args[1::2]))
+    sets = [v for k, v in zip(args[0::2], args[1::2]) if k == "--set"]
+    rebuilt = preset(opts["--preset"], cfg.algo.name, opts.get("--variant", "paper"),
+                     total_steps=cfg.total_steps, **parse_sets(sets))
+    assert rebuilt == cfg
+    assert len(args) <= 2 + 2 * 4, args   # the nearest preset, not every field
+
+
 def test_the_fast_variants_estimates_are_k_head_pairs_on_the_target_trunk():
     cfg = tiny("adrq", averaged_k=3, shared_target_trunk=True)
     assert preset("cpu", "htaradrq", "fast").shared_target_trunk and preset("cpu", "htaradrq", "fast").aug_queries == 1

@@ -185,9 +185,20 @@ def test_train_and_eval_from_the_command_line(tmp_path):
         return subprocess.run([NAVCTL, *args], capture_output=True, text=True, timeout=600)
 
     proc = navctl("train", "--serial", "--algo", "htaradrq", "--env", "open", "--steps", "150", "--out", str(run),
-                  *sets)
+                  "--variant", "fast", "--set", "master_ratio=1", *sets)
     assert proc.returncode == 0, proc.stderr
-    assert "eval @ 100" in proc.stdout and "replay:" in proc.stdout
+    assert "eval @ 100" in proc.stdout and "replay:" in proc.stdout and "master ratio 1)" in proc.stdout
+    # any run folder ships, its record naming the variant and the train arguments that rebuild its config
+    model = tmp_path / "model"
+    proc = navctl("experiment", "ship", "--root", str(tmp_path), "--run", "cli", "--out", str(model),
+                  "--candidates", "2", "--episodes", "2")
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads((model / "EVAL.json").read_text())
+    assert (record["algo"], record["variant"], record["env"], record["episodes"]) == ("htaradrq", "fast", "open", 2)
+    args = record["trained"].split(", ")[0].split()
+    assert args[:6] == ["navctl", "train", "--serial", "--algo", "htaradrq", "--env"] and "master_ratio=1" in args
+    assert navctl("experiment", "ship", "--root", str(tmp_path), "--run", "none", "--out",
+                  str(tmp_path / "m2")).stderr.strip().endswith("holds no run")
     proc = navctl("eval", "--checkpoint", str(run), "--env", "open", "--episodes", "3", "--json",
                   "--out", str(tmp_path / "eval.json"))
     assert proc.returncode == 0, proc.stderr

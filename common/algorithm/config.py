@@ -329,6 +329,29 @@ def preset(name: str, algo: str | Switches = "htaradrq", variant: str = "paper",
     return cfg
 
 
+def _flat(cfg: TrainConfig) -> dict[str, Any]:
+    """Every field but the algorithm's switches, `net.` fields by that name."""
+    d = cfg.to_dict()
+    return {**{k: v for k, v in d.items() if k not in ("algo", "algo_name", "net")},
+            **{f"net.{k}": v for k, v in d["net"].items()}}
+
+
+def train_arguments(cfg: TrainConfig) -> list[str]:
+    """The shortest `--preset P [--variant V] [--set KEY=VALUE ...]` that make
+    `navctl train` build `cfg` (with `--algo` and `--steps`, which it leaves
+    out): what a model's record says it was trained with."""
+    variant = variant_of(cfg)
+    named = variant if variant != "custom" else "paper"
+    options = []
+    for name in PRESETS:
+        base = _flat(preset(name, cfg.algo, named))
+        sets = [f"{k}={json.dumps(v, separators=(',', ':'))}" for k, v in _flat(cfg).items()
+                if k != "total_steps" and v != base[k]]
+        options.append(["--preset", name, *(["--variant", named] if named != "paper" else []),
+                        *(a for kv in sets for a in ("--set", kv))])
+    return min(options, key=len)
+
+
 def parse_sets(items: list[str]) -> dict[str, Any]:
     """`key=value` overrides of TrainConfig fields (values parsed as JSON when
     they parse, else kept as strings); `net.key=value` for NetConfig.
