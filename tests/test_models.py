@@ -1,6 +1,6 @@
 """The policies that ship in models/: each loads as a checkpoint, its
-EVAL.json states what it achieved, and it flies far better than the greedy
-baseline on the same 10 episodes."""
+EVAL.json states what it achieved, and on fresh episodes it flies better
+than the greedy baseline beyond doubt and as well as its record says."""
 
 from __future__ import annotations
 
@@ -11,11 +11,14 @@ import pytest
 
 from navctl.common.algorithm import checkpoint
 from navctl.common.algorithm.agent import AgentPolicy
-from navctl.common.evaluation import run_episodes
+from navctl.common.evaluation import difference_interval, run_episodes
 from navctl.common.sim.baselines import make_baseline
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
 SHIPPED = sorted(p.name for p in MODELS.iterdir() if p.is_dir())
+# episodes no training (random seeds), evaluation (10,000,000..), validation
+# (5,000,000..) or test (0..) flies
+FRESH_SEED, FRESH_EPISODES = 20_000_000, 20
 
 
 def test_the_shipped_models_are_the_expected_ones():
@@ -23,7 +26,7 @@ def test_the_shipped_models_are_the_expected_ones():
 
 
 @pytest.mark.parametrize("name", SHIPPED)
-def test_a_shipped_model_beats_greedy_on_its_scene(name, make_env):
+def test_a_shipped_model_beats_greedy_on_fresh_episodes_as_its_record_says(name, make_env):
     folder = MODELS / name
     record = json.loads((folder / "EVAL.json").read_text())
     assert record["episodes"] >= 100 and 0.0 <= record["success_rate"] <= 1.0
@@ -32,10 +35,13 @@ def test_a_shipped_model_beats_greedy_on_its_scene(name, make_env):
     size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
     assert size < 8 * 2 ** 20, "shipped policies are policy-only checkpoints"
     env = make_env(record["env"], height=agent.cfg.height, width=agent.cfg.width)
-    learned = run_episodes(env, AgentPolicy(agent), 10, seed=0)
-    greedy = run_episodes(env, make_baseline("greedy", env), 10, seed=0)
-    assert learned.success_rate >= greedy.success_rate + 0.4, (learned, greedy)
-    assert learned.success_rate >= 0.8
+    n = FRESH_EPISODES
+    learned = round(n * run_episodes(env, AgentPolicy(agent), n, seed=FRESH_SEED).success_rate)
+    greedy = round(n * run_episodes(env, make_baseline("greedy", env), n, seed=FRESH_SEED).success_rate)
+    assert difference_interval(learned, n, greedy, n)[0] > 0, f"{learned} against greedy's {greedy} of {n}"
+    recorded = round(record["success_rate"] * record["episodes"])
+    low, high = difference_interval(learned, n, recorded, record["episodes"])
+    assert low < 0 < high, f"{learned} of {n} fresh episodes against {recorded} of {record['episodes']} on record"
 
 
 @pytest.mark.parametrize("name", SHIPPED)
