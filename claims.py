@@ -49,10 +49,11 @@ CLAIMS = (
     Claim("navctl", "fast-shared above DrQ (the same updates)", "htaradrq-fast-shared", "drq"),
     Claim("navctl", "three times the updates pay: fast-shared-x3 above fast-shared", "htaradrq-fast-shared-x3",
           "htaradrq-fast-shared"),
-    Claim("navctl", "fast-shared-x3 above DrQ (each sub-policy updated as DrQ is)", "htaradrq-fast-shared-x3", "drq"),
-    Claim("navctl", "fast-shared-x3 above the paper's HTARADrQ", "htaradrq-fast-shared-x3", "htaradrq"),
     Claim("navctl", "Table I's master schedule pays: fast-shared-x3 above fast-shared-x3-m1",
           "htaradrq-fast-shared-x3", "htaradrq-fast-shared-x3-m1"),
+    Claim("navctl", "fast-shared-x3-m1 above DrQ (each sub-policy updated as DrQ is)", "htaradrq-fast-shared-x3-m1",
+          "drq"),
+    Claim("navctl", "fast-shared-x3-m1 above the paper's HTARADrQ", "htaradrq-fast-shared-x3-m1", "htaradrq"),
 )
 
 HOLDS, OPPOSITE, UNDECIDED = "holds", "does not hold (the opposite order)", "cannot be decided at this budget"

@@ -135,7 +135,8 @@ def _paper_runs() -> list[RunSpec]:
 # fast-shared-x3-m1: that with one master update per master decision
 # (`master_ratio=1`) instead of Table I's 30 per episode end, which on these
 # scenes' short episodes take most of a run's time (docs/performance.md,
-# "The master's schedule").
+# "The master's schedule"): it learned as fast-shared-x3 did on B at a ninth
+# of the master's updates, so it is the variant with three seeds.
 _FAST_SHARED = ("--variant", "fast", "--set", "shared_sub_replay=true")
 VARIANTS = {"fast-shared": _FAST_SHARED,
             "fast-shared-x3": (*_FAST_SHARED, "--set", "replay_ratio=0.75"),
@@ -146,8 +147,8 @@ HARD_SCENES = ("A-hard", "B-hard")
 def _hard_runs() -> list[RunSpec]:
     runs = []
     for env in HARD_SCENES:
-        for algo, variant, seeds in (("drq", "", 3), ("htaradrq", "", 3), ("htaradrq", "fast-shared-x3", 3),
-                                     ("htaradrq", "fast-shared", 1), ("htaradrq", "fast-shared-x3-m1", 1),
+        for algo, variant, seeds in (("drq", "", 3), ("htaradrq", "", 3), ("htaradrq", "fast-shared-x3-m1", 3),
+                                     ("htaradrq", "fast-shared", 1), ("htaradrq", "fast-shared-x3", 1),
                                      ("sac", "", 1), ("taradrq", "", 1)):
             runs += [RunSpec(f"{_label(algo, variant)}-{env}-s{s}", algo, env, s, "main", variant, "hard")
                      for s in range(seeds)]
@@ -469,7 +470,8 @@ def recorded(path: Path, budget: int | None = None, protocol_name: str | None = 
     rewrite it) is of another budget or protocol; a report never overwrites
     such a file. Without `budget` the rows still say how far each run got,
     which `finished` weighs against any budget. A record without a protocol
-    is the paper's (the first kind there was)."""
+    is the paper's (the first kind there was). A row of a run the protocol
+    no longer plans is refused unless it never started (skipped)."""
     if not path.is_file():
         return {}
     try:
@@ -486,6 +488,9 @@ def recorded(path: Path, budget: int | None = None, protocol_name: str | None = 
         out = {}
         for row in doc["runs"]:
             name = row.get("name") if isinstance(row, dict) else None
+            if name not in planned and isinstance(row, dict) and row.get("steps") == 0 \
+                    and row.get("tests_done") == [] and not doc.get("tests", {}).get(name):
+                continue   # planned once and never started: the protocol has dropped it since
             if name not in planned:
                 raise ValueError(f"run {name!r} is not in the protocol")
             _number(row.get("steps"), f"{name}'s steps")

@@ -38,15 +38,15 @@ def test_the_hard_protocol_holds_its_runs_and_trains_each_serially_at_a_quarter_
     runs = {r.name: r for r in protocol("hard")}
     assert len(runs) == len(protocol("hard")) and not set(runs) & {r.name for r in protocol()}, "names never repeat"
     for env in ("A-hard", "B-hard"):
-        for label, seeds in (("drq", 3), ("htaradrq", 3), ("htaradrq-fast-shared-x3", 3), ("htaradrq-fast-shared", 1),
-                             ("htaradrq-fast-shared-x3-m1", 1), ("sac", 1), ("taradrq", 1)):
+        for label, seeds in (("drq", 3), ("htaradrq", 3), ("htaradrq-fast-shared-x3-m1", 3), ("htaradrq-fast-shared", 1),
+                             ("htaradrq-fast-shared-x3", 1), ("sac", 1), ("taradrq", 1)):
             assert [r.seed for r in runs.values() if r.label == label and r.env == env] == list(range(seeds))
         assert {f"greedy-{env}", f"random-{env}"} <= set(runs) and runs[f"greedy-{env}"].tests == [(env, 0)]
-    hard, spec = PROTOCOLS["hard"], runs["htaradrq-fast-shared-x3-B-hard-s2"]
+    hard, spec = PROTOCOLS["hard"], runs["htaradrq-fast-shared-x3-m1-B-hard-s2"]
     assert spec.algo == "htaradrq" and find_run(spec.name) == spec and find_run("sac-B-s0").protocol == "paper"
     assert hard.new_run(spec) == ["--algo", "htaradrq", "--env", "B-hard", "--preset", "cpu", "--seed", "2",
                                   "--set", "replay_ratio=0.25", "--variant", "fast", "--set", "shared_sub_replay=true",
-                                  "--set", "replay_ratio=0.75"]   # the variant's own ratio wins
+                                  "--set", "replay_ratio=0.75", "--set", "master_ratio=1"]   # the variant's ratio wins
     assert hard.mode(spec, actors=2) == ["--serial"] and PROTOCOLS["paper"].mode(spec, actors=2) == ["--actors", "2"]
     with pytest.raises(ValueError, match="unknown protocol 'easy'; known: paper, hard"):
         protocol("easy")
@@ -58,18 +58,18 @@ def test_hard_runs_train_serially_and_report_intervals_and_verdicts(tmp_path):
     line), and the report pools, bounds and judges what finished."""
     root, out = tmp_path / "hard", tmp_path / "r"
     navctl("experiment", "run", "--protocol", "hard", "--root", str(root), "--jobs", "2", "--budget", "300",
-           "--test-episodes", "4", "--only", "htaradrq-fast-shared-x3-B-hard-s0,drq-B-hard-s0,greedy-B-hard")
-    log = (root / "htaradrq-fast-shared-x3-B-hard-s0.log").read_text()
+           "--test-episodes", "4", "--only", "htaradrq-fast-shared-x3-m1-B-hard-s0,drq-B-hard-s0,greedy-B-hard")
+    log = (root / "htaradrq-fast-shared-x3-m1-B-hard-s0.log").read_text()
     threads = max(1, available_cores() // 2)     # no actors beside a serial run
-    assert "train htaradrq on B-hard (cpu preset, fast variant" in log and "replay ratio 0.75" in log
+    assert "train htaradrq on B-hard (cpu preset, fast variant" in log and "replay ratio 0.75, master ratio 1)" in log
     assert "train drq on B-hard (cpu preset, paper variant" in (root / "drq-B-hard-s0.log").read_text() and \
         "replay ratio 0.25" in (root / "drq-B-hard-s0.log").read_text()
     assert f"serial: {threads} torch thread(s) (--threads)" in log and "actor process" not in log
-    assert json.loads((root / "htaradrq-fast-shared-x3-B-hard-s0" / "config.json").read_text())["shared_sub_replay"]
+    assert json.loads((root / "htaradrq-fast-shared-x3-m1-B-hard-s0" / "config.json").read_text())["shared_sub_replay"]
     navctl("experiment", "report", "--protocol", "hard", "--root", str(root), "--budget", "300", "--out", str(out))
     text = (out / "report.md").read_text()
     tests = {n: json.loads((root / n / "test-B-hard.json").read_text())
-             for n in ("drq-B-hard-s0", "htaradrq-fast-shared-x3-B-hard-s0", "greedy-B-hard")}
+             for n in ("drq-B-hard-s0", "htaradrq-fast-shared-x3-m1-B-hard-s0", "greedy-B-hard")}
     from navctl.common.evaluation import difference_interval, wilson_interval
 
     drq = tests["drq-B-hard-s0"]
@@ -77,9 +77,9 @@ def test_hard_runs_train_serially_and_report_intervals_and_verdicts(tmp_path):
     lo, hi = wilson_interval(k, 4)
     assert f"| drq | - | {100 * k / 4:.0f} % ({100 * lo:.0f}-{100 * hi:.0f}) [1 of 3 seeds] |" in text
     assert len(drq["crash_steps"]) == round(drq["collision_rate"] * 4)
-    fast = round(tests["htaradrq-fast-shared-x3-B-hard-s0"]["success_rate"] * 4)
+    fast = round(tests["htaradrq-fast-shared-x3-m1-B-hard-s0"]["success_rate"] * 4)
     lo, hi = difference_interval(fast, 4, k, 4)
-    row = next(line for line in text.splitlines() if "fast-shared-x3 above DrQ" in line)
+    row = next(line for line in text.splitlines() if "fast-shared-x3-m1 above DrQ" in line)
     assert row.endswith(f"| not yet run | {100 * (fast - k) / 4:+.0f} points ({100 * lo:+.0f} to {100 * hi:+.0f}): "
                         "**cannot be decided at this budget** |"), row   # four episodes decide nothing
     assert "| HTARADrQ succeeds more often than DrQ | not yet run | not yet run |" in text
@@ -293,8 +293,10 @@ def test_a_damaged_record_stops_the_report_and_is_left_as_it_was(tmp_path, damag
         bad = navctl("experiment", *cmd, "--root", str(tmp_path / "paper"), "--budget", "500", check=False)
         assert bad.returncode == 2 and "is not a report's record" in bad.stderr
     assert (out / "results.json").read_text() == text and sorted(p.name for p in out.iterdir()) == ["results.json"]
-    if damage == "nan":  # and the good record is taken: a run this machine has not, reported from the record
-        (out / "results.json").write_text(json.dumps(good))
+    if damage == "nan":  # and the good record is taken: a run this machine has not, reported from the record,
+        dropped = {"name": "dropped-B-s0", "algo": "drq", "env": "B", "seed": 0, "group": "main", "steps": 0,
+                   "tests_done": [], "complete": False}    # beside a run the protocol planned once, never started
+        (out / "results.json").write_text(json.dumps({**good, "runs": good["runs"] + [dropped]}))
         navctl("experiment", "report", "--out", str(out), "--root", str(tmp_path / "paper"), "--budget", "500")
         assert "| greedy | - | 12.5 | - |" in (out / "report.md").read_text()
 
