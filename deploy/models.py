@@ -46,7 +46,13 @@ def shipped() -> list[dict[str, Any]]:
 
 
 def for_scene(scene: str) -> Path | None:
-    """The shipped HTARADrQ policy of a scene, else scene A's (the open
-    arena has none of its own), else None."""
-    by_name = {r["name"]: Path(r["path"]) for r in shipped()}
-    return by_name.get(f"htaradrq-{scene}-cpu") or by_name.get("htaradrq-A-cpu")
+    """The shipped policy of a scene that tested best (its EVAL.json's
+    success; any algorithm or variant, a tie to the name first in order),
+    else scene A's (the open arena has none of its own), else None."""
+    rows = [r for r in shipped() if "error" not in r and isinstance(r.get("success_rate"), (int, float))]
+
+    def best(key: str) -> Path | None:
+        mine = sorted((r for r in rows if r.get("env") == key), key=lambda r: r["name"])
+        return Path(max(mine, key=lambda r: r["success_rate"])["path"]) if mine else None
+
+    return best(scene) or best("A")

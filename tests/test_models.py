@@ -133,3 +133,21 @@ def test_an_installed_package_finds_its_models_without_a_path(tmp_path):
     assert fly.returncode == 0, fly.stdout[-2000:] + fly.stderr[-2000:]
     report = json.loads(fly.stdout)
     assert report["outcome"] == "arrival" and report["checkpoint"].startswith(str(site))
+
+
+def test_a_scene_flies_its_best_shipped_model_and_one_without_flies_scene_as(tmp_path, monkeypatch):
+    """`deploy fly` without --checkpoint takes the scene's best-tested model,
+    whatever its variant; a scene with none, scene A's best."""
+    from navctl.deploy.models import ENV_VAR, for_scene
+
+    for name, env, success in (("htaradrq-B-cpu", "B", 0.82), ("htaradrq-fast-x-B-cpu", "B", 0.9),
+                               ("drq-B-cpu", "B", 0.85), ("htaradrq-A-cpu", "A", 0.98), ("broken-A-cpu", "A", None)):
+        (tmp_path / name / "checkpoints").mkdir(parents=True)
+        (tmp_path / name / "checkpoints" / "latest").write_text("step_000000001")
+        (tmp_path / name / "EVAL.json").write_text("{" if success is None else
+                                                   json.dumps({"algo": name.split("-")[0], "env": env,
+                                                               "success_rate": success}))
+    monkeypatch.setenv(ENV_VAR, str(tmp_path))
+    assert for_scene("B") == tmp_path / "htaradrq-fast-x-B-cpu"
+    assert for_scene("open") == tmp_path / "htaradrq-A-cpu"   # the broken record is passed over
+    assert for_scene("C").name == "htaradrq-C-cpu"            # the package's own, where the folder has none
