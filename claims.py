@@ -98,7 +98,8 @@ def judge(claim: Claim, better: Pooled | None, worse: Pooled | None) -> tuple[st
         return "-", "not yet run"
     if claim.measure == "success":
         lo, hi = difference_interval(better.successes, better.episodes, worse.successes, worse.episodes)
-        return f"{100 * (better.rate - worse.rate):+.0f} points ({100 * lo:+.0f} to {100 * hi:+.0f})", verdict((lo, hi))
+        d = round(100 * (better.rate - worse.rate))
+        return f"{d:+d} point{'' if abs(d) == 1 else 's'} ({100 * lo:+.0f} to {100 * hi:+.0f})", verdict((lo, hi))
     interval = mean_difference_interval(better.crash_steps, worse.crash_steps)
     if interval is None:
         return "-", "cannot be decided (fewer than two crashes, or no crash steps on record)"
