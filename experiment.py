@@ -365,7 +365,8 @@ def _shipped_from(folder: Path, name: str) -> tuple[dict, str]:
             raise ValueError(f"{name!r} is not a single-scene training run of a protocol")
         mode = "serial" if PROTOCOLS[spec.protocol].serial else "distributed"
         return ({"algo": spec.algo, **({"variant": spec.variant} if spec.variant else {}), "env": spec.env,
-                 "seed": spec.seed}, f"navctl experiment run --protocol {spec.protocol} --only {name} ({mode}, cpu preset)")
+                 "seed": spec.seed},
+                f"navctl experiment run --protocol {spec.protocol} --only {name} ({mode}, cpu preset)")
     if not runfolder.holds_run(folder):
         raise ValueError(f"{name!r} is no run of a protocol, and {folder} holds no run")
     meta, cfg = runfolder.read(folder), checkpoint.config_of(folder)

@@ -38,8 +38,8 @@ def test_the_hard_protocol_holds_its_runs_and_trains_each_serially_at_a_quarter_
     runs = {r.name: r for r in protocol("hard")}
     assert len(runs) == len(protocol("hard")) and not set(runs) & {r.name for r in protocol()}, "names never repeat"
     for env in ("A-hard", "B-hard"):
-        for label, seeds in (("drq", 3), ("htaradrq", 3), ("htaradrq-fast-shared-x3-m1", 3), ("htaradrq-fast-shared", 1),
-                             ("htaradrq-fast-shared-x3", 1), ("sac", 1), ("taradrq", 1)):
+        for label, seeds in (("drq", 3), ("htaradrq", 3), ("htaradrq-fast-shared-x3-m1", 3),
+                             ("htaradrq-fast-shared", 1), ("htaradrq-fast-shared-x3", 1), ("sac", 1), ("taradrq", 1)):
             assert [r.seed for r in runs.values() if r.label == label and r.env == env] == list(range(seeds))
         assert {f"greedy-{env}", f"random-{env}"} <= set(runs) and runs[f"greedy-{env}"].tests == [(env, 0)]
     hard, spec = PROTOCOLS["hard"], runs["htaradrq-fast-shared-x3-m1-B-hard-s2"]
