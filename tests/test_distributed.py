@@ -113,6 +113,46 @@ def test_a_joint_run_waits_for_every_scenes_last_evaluation(tmp_path):
     assert sorted(r["env"] for r in evals if r["kind"] == "eval" and r["step"] == 400) == ["A", "open"]
 
 
+@pytest.mark.parametrize("master_ratio", [0.0, 0.5])
+def test_the_distributed_learner_owes_the_master_what_the_serial_loop_does(tmp_path, master_ratio):
+    """Episodes published over a loopback bus, one batch each: the learner
+    does Table I's 30 master updates per episode end after the seed phase, or
+    `master_ratio` per master transition (N-step segment) those episodes
+    brought, as `navctl train --serial` does; the episode whose batch arrived
+    in the seed phase owes nothing, and no update is done beyond what is owed."""
+    endpoint = free_tcp_endpoint()
+    cfg = preset("cpu", "htaradrq", height=16, width=24, net=TINY_NET, sub_steps=3, batch_size=4, seed_steps=1,
+                 total_steps=10 ** 6, master_ratio=master_ratio)
+    learner = Learner(cfg, LearnerOptions(run="owed", out=tmp_path / "owed", listen=[endpoint],
+                                          status_every_s=0.2), "open", 0, lambda _: None)
+    c, keys, stop, done = learner.algo.counters, P.Keys("owed"), threading.Event(), threading.Event()
+    threading.Thread(target=lambda: (learner.run(stop=stop.is_set), done.set()), daemon=True).start()
+    session = open_session("peer", connect=[endpoint])
+    env, agent = UAVNavEnv("open", height=16, width=24), Agent.fresh(cfg, seed=5)
+    batcher, segments = ExperienceBatcher("a-1", "inc", lambda: 0), []
+    try:
+        bus = Bus(endpoint, "owed", session)
+        bus.wait(lambda: bus.status)
+        pub = session.declare_publisher(keys.experience("a-1"))
+        for ep in range(8):
+            run_episode(env, agent, batcher, 100 + ep, lambda: ("random", 1.0))
+            segments.append(len(batcher.master))
+            sent = c.env_steps + len(batcher.sub)
+            pub.put(P.encode(batcher.take()))
+            bus.wait(lambda: c.env_steps == sent, timeout=30.0)
+        owed = 30 * (len(segments) - 1) if master_ratio == 0 else int(master_ratio * sum(segments[1:]))
+        assert sum(segments[1:]) >= 3 * len(segments[1:]) and owed > 0
+        bus.wait(lambda: c.master_updates >= owed, timeout=120.0)
+        time.sleep(1.0)   # the trainer had time to overshoot, were it to
+        assert c.master_updates == owed and c.episodes == len(segments)
+        assert learner.rejections.count == 0
+    finally:
+        stop.set()
+        env.close()
+        session.close()
+    assert done.wait(60.0)
+
+
 def malformed(n: int):
     """n hostile payloads: random bytes, truncated msgpack, another schema
     version, NaN arrays, wrong shapes, one over the size limit."""
