@@ -88,6 +88,7 @@ def train(algo: str = AlgoOpt,
     typer.echo(f"train {cfg.algo.name} on {env} ({preset} preset, {variant_of(cfg)} variant, {cfg.height}x"
                f"{cfg.width}, batch {cfg.batch_size}, replay ratio {cfg.replay_ratio:g}"
                + (f", master ratio {cfg.master_ratio:g}" if cfg.algo.hierarchical and cfg.master_ratio else "")
+               + (f", layouts 0-{cfg.layouts - 1}" if cfg.layouts > 1 else "")
                + f") for {cfg.total_steps} steps -> {out}"
                + ("" if serial else f" with {actors} actor process(es)"))
     torch_threads("serial" if serial else "learner", 0 if serial else busy_beside_learner(actors, len(set(envs))), threads)

@@ -327,7 +327,7 @@ class Actor:
             self.apply_weights()
 
     def train_forever(self) -> None:
-        env = UAVNavEnv(self.spec.env, height=self.cfg.height, width=self.cfg.width)
+        env = UAVNavEnv(self.spec.env, height=self.cfg.height, width=self.cfg.width, layouts=self.cfg.layouts)
         self.batcher = ExperienceBatcher(self.spec.actor, self.incarnation, lambda: self.version)
 
         def step_hook(d) -> None:

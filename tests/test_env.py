@@ -89,6 +89,37 @@ def test_layout_seeds_are_reproducible_and_vary():
         assert build_scene(key, 0).obstacles != build_scene(key, 1).obstacles
 
 
+def test_an_env_of_many_layouts_flies_each_seed_as_that_layouts_env_would(make_env):
+    """`layouts=3` flies episode seed s on layout s % 3 (of a harder level
+    too), and the episode is the one an env of that layout alone flies from
+    the same seed, also when it comes back to a layout it flew before."""
+    many = make_env("B-hard", layouts=3, layout_seed=4)
+    alone = {k: make_env("B-hard", layout_seed=4 + k) for k in range(3)}
+    actions = np.random.default_rng(0).uniform(-1, 1, (12, 1)).astype(np.float32)
+    for seed in (6, 7, 8, 3):   # layouts 4, 5, 6, then 4 again
+        traces = []
+        for env in (many, alone[seed % 3]):
+            obs, info = env.reset(seed=seed)
+            trace = [obs["depth"].copy(), obs["state"].copy(), info["position"], info["layout_seed"]]
+            for a in actions:
+                obs, r, te, tr, info = env.step(a)
+                trace += [obs["depth"].copy(), r, info["position"]]
+                if te or tr:
+                    break
+            traces.append(trace)
+        assert traces[0][3] == 4 + seed % 3 and many.scene == alone[seed % 3].scene
+        assert len(traces[0]) == len(traces[1])
+        for u, v in zip(*traces):
+            np.testing.assert_array_equal(u, v)
+    assert many.scene.key == "B-hard" and many.max_steps == alone[0].max_steps
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1025, 2.0, True])
+def test_a_layout_count_no_one_would_mean_is_refused(bad):
+    with pytest.raises(ValueError, match="layouts must be an integer in \\[1, 1024\\]"):
+        UAVNavEnv("A", height=36, width=64, layouts=bad)
+
+
 @pytest.mark.parametrize("thickness", [0.2, 0.01])
 def test_flying_into_a_wall_crashes_at_the_right_step(make_env, thickness):
     face = 4.94  # m ahead of the start; the sphere (r 0.25) touches it past 4.69 m

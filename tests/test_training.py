@@ -434,3 +434,28 @@ def test_the_master_is_updated_per_episode_end_or_per_segment(tmp_path, sets, pe
 def test_a_master_ratio_no_one_would_mean_is_refused(bad):
     with pytest.raises(ValueError, match="master_ratio must be"):
         preset("cpu", "htaradrq", master_ratio=float(bad))
+
+
+def test_training_flies_its_layouts_in_turn_and_evaluates_on_the_first(tmp_path, monkeypatch):
+    """`layouts=3`: the serial loop's training episodes fly layouts 0-2 (each
+    episode seed's own), its evaluations layout 0 only; the count is kept
+    in the run's config and refused where no one would mean it."""
+    from navctl.common.sim.env import UAVNavEnv
+    from navctl.learner import serial
+
+    flown: dict[int, list[int]] = {}
+
+    class Recording(UAVNavEnv):   # the real env, telling which layout each episode flew
+        def reset(self, *, seed=None, options=None):
+            obs, info = super().reset(seed=seed, options=options)
+            flown.setdefault(id(self), []).append(info["layout_seed"])
+            return obs, info
+
+    monkeypatch.setattr(serial, "UAVNavEnv", Recording)
+    train_serial(quick("drq", layouts=3), "open", tmp_path / "run", seed=0, log=quiet)
+    trained, evaluated = flown.values()   # the loop builds its training env first
+    assert set(trained) == {0, 1, 2} and len(trained) > 6 and set(evaluated) == {0}
+    assert checkpoint.config_of(tmp_path / "run").layouts == 3
+    for bad in (0, 1025):
+        with pytest.raises(ValueError, match="layouts must be"):
+            preset("cpu", "drq", layouts=bad)

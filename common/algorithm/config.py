@@ -14,6 +14,8 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, get_type_hints
 
+from navctl.common.sim.scenes import MAX_LAYOUTS
+
 
 @dataclass(frozen=True)
 class Switches:
@@ -152,6 +154,9 @@ class TrainConfig:
     net: NetConfig = field(default_factory=NetConfig)
     height: int = 144
     width: int = 256
+    # training episodes fly layouts 0 .. layouts-1 of the scene in turn (UAVNavEnv's `layouts`):
+    # one layout teaches that layout, many the kind of scene; evaluations and tests fly layout 0
+    layouts: int = 1
     total_steps: int = 100_000           # Z
     seed_steps: int = 2_000              # n: uniform random actions and master choices
     batch_size: int = 128                # B
@@ -213,6 +218,8 @@ class TrainConfig:
         if self.replay_ratio > MAX_REPLAY_RATIO:
             raise ValueError(f"replay_ratio must be <= {MAX_REPLAY_RATIO:g} updates per env step, "
                              f"got {self.replay_ratio!r}")
+        if not 1 <= self.layouts <= MAX_LAYOUTS:
+            raise ValueError(f"layouts must be in [1, {MAX_LAYOUTS}], got {self.layouts!r}")
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2")
         if self.net.encoder_dtype not in ENCODER_DTYPES:

@@ -23,12 +23,18 @@ arrival radius, else d_pre - d_cur in metres. Crash and arrival terminate;
 timeout truncates. ``info["outcome"]`` says which ("crash", "arrival",
 "timeout" or "running") beside position, yaw, distance and step; a crash adds
 ``obstacle_bearing``, the bearing (rad, + left) of the obstacle it touched.
+
+Layouts: ``layouts=N`` flies the N layouts ``layout_seed`` ...
+``layout_seed + N - 1`` of the scene, episode seed s on ``layout_seed + s %
+N`` (so consecutive seeds take them in turn, and an episode stays a function
+of its seed); ``info["layout_seed"]`` says which. Training on many layouts is
+how a policy learns the kind of scene rather than one layout of it.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 import gymnasium as gym
@@ -37,10 +43,31 @@ from gymnasium import spaces
 
 from navctl.common.sim.envconfig import EnvConfig
 from navctl.common.sim.observation import STATE_HIGH, STATE_LOW, state_vector
-from navctl.common.sim.scenes import Scene, build_scene, sensor_of
+from navctl.common.sim.scenes import MAX_LAYOUTS, Scene, build_scene, sensor_of
 from navctl.common.sim.world import Camera, World
 
 OUTCOMES = ("running", "crash", "arrival", "timeout")
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """One layout and where starts and goals are drawn from in it: kept per
+    layout, as finding the free cells costs 0.2-0.9 s, where building the
+    world again costs 0.05 s and a pybullet client 28 MB kept."""
+
+    scene: Scene
+    free_mask: np.ndarray
+    grid_x: np.ndarray
+    grid_y: np.ndarray
+    free_cells: np.ndarray
+
+    @classmethod
+    def of(cls, world: World, cfg: EnvConfig) -> "_Layout":
+        free_mask, xs, ys = world.free_grid(cfg.grid_resolution, cfg.passage_radius)
+        cells = np.argwhere(free_mask)
+        if len(cells) == 0:
+            raise ValueError(f"scene {world.scene.name} (layout {world.scene.layout_seed}) has no free space to fly in")
+        return cls(world.scene, free_mask, xs, ys, cells)
 
 
 class UAVNavEnv(gym.Env):
@@ -48,27 +75,28 @@ class UAVNavEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
 
-    def __init__(self, scene: str | Scene = "A", *, layout_seed: int = 0,
+    def __init__(self, scene: str | Scene = "A", *, layout_seed: int = 0, layouts: int = 1,
                  render_mode: str | None = None, config: EnvConfig | None = None, **overrides: Any):
         unknown = set(overrides) - {f.name for f in fields(EnvConfig)}
         if unknown:
             raise TypeError(f"unknown env option(s): {', '.join(sorted(unknown))}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.scene = scene if isinstance(scene, Scene) else build_scene(scene, layout_seed)
+        if (not isinstance(layouts, int) or isinstance(layouts, bool) or not 1 <= layouts <= MAX_LAYOUTS
+                or (layouts > 1 and isinstance(scene, Scene))):
+            raise ValueError(f"layouts must be an integer in [1, {MAX_LAYOUTS}] (1 for a Scene object), "
+                             f"got {layouts!r}")
+        first = scene if isinstance(scene, Scene) else build_scene(scene, layout_seed)
         # the scene's own sensor (a harder level's) over `config`, keywords over both
-        self.cfg = replace(config or EnvConfig(), **{**sensor_of(self.scene.key), **overrides})
+        self.cfg = replace(config or EnvConfig(), **{**sensor_of(first.key), **overrides})
         self.cfg.validate()
         self.render_mode = render_mode
-        self.max_steps = self.cfg.max_steps or self.scene.max_steps
-        cam = Camera(self.cfg.height, self.cfg.width, self.cfg.hfov_deg, self.cfg.near, self.cfg.far)
-        self.world = World(self.scene, cam, self.cfg.altitude, self.cfg.uav_radius)
-        # where starts and goals are drawn from (and what the planner baseline plans over)
-        self.free_mask, self.grid_x, self.grid_y = self.world.free_grid(self.cfg.grid_resolution,
-                                                                        self.cfg.passage_radius)
-        self.free_cells = np.argwhere(self.free_mask)
-        if len(self.free_cells) == 0:
-            raise ValueError(f"scene {self.scene.name} has no free space to fly in")
+        self.max_steps = self.cfg.max_steps or first.max_steps
+        self.camera = Camera(self.cfg.height, self.cfg.width, self.cfg.hfov_deg, self.cfg.near, self.cfg.far)
+        self.layout_seed, self.layouts = layout_seed, layouts
+        self._layouts: dict[int, _Layout] = {}
+        self.world: World | None = None
+        self._enter(layout_seed, first)
         self._range = self.cfg.max_range or self.cfg.far
         self._rate_max = math.radians(self.cfg.yaw_rate_max_deg)
 
@@ -86,6 +114,9 @@ class UAVNavEnv(gym.Env):
         """New start and goal in free space. ``options`` may fix ``start``
         (x, y), ``goal`` (x, y) and ``yaw`` (rad) for scripted episodes."""
         super().reset(seed=seed)
+        if self.layouts > 1:  # the episode's layout: a function of its seed, as the rest of it is
+            k = seed % self.layouts if seed is not None else int(self.np_random.integers(self.layouts))
+            self._enter(self.layout_seed + k)
         options = options or {}
         start, goal = options.get("start"), options.get("goal")
         for name, xy in (("start", start), ("goal", goal)):
@@ -146,6 +177,23 @@ class UAVNavEnv(gym.Env):
     def close(self) -> None:
         self.world.close()
 
+    def _enter(self, layout_seed: int, scene: Scene | None = None) -> None:
+        """Fly layout `layout_seed` from now on (its free cells found once)."""
+        if self.world is not None and self.scene.layout_seed == layout_seed:
+            return
+        known = self._layouts.get(layout_seed)
+        scene = known.scene if known else scene or build_scene(self.scene.key, layout_seed)
+        if self.world is not None:
+            self.world.close()
+        self.world = World(scene, self.camera, self.cfg.altitude, self.cfg.uav_radius)
+        try:
+            here = known or self._layouts.setdefault(layout_seed, _Layout.of(self.world, self.cfg))
+        except ValueError:
+            self.world.close()
+            raise
+        self.scene, self.free_mask, self.grid_x, self.grid_y, self.free_cells = \
+            here.scene, here.free_mask, here.grid_x, here.grid_y, here.free_cells
+
     # -- pieces -------------------------------------------------------------
 
     def top_view(self, size: int = 512) -> np.ndarray:
@@ -200,7 +248,8 @@ class UAVNavEnv(gym.Env):
 
     def _info(self, outcome: str) -> dict[str, Any]:
         info = {"outcome": outcome, "position": (self.x, self.y), "yaw": self.yaw,
-                "distance": self._distance(), "step": self.steps, "goal": self.goal}
+                "distance": self._distance(), "step": self.steps, "goal": self.goal,
+                "layout_seed": self.scene.layout_seed}
         if outcome == "crash":  # where the touched obstacle was: ahead, or beside, out of the camera's view
             info["obstacle_bearing"] = self.world.obstacle_bearing(self.x, self.y, self.yaw)
         return info

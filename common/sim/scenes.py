@@ -441,6 +441,9 @@ def scene_spec(name: str) -> SceneSpec:
     raise ValueError(f"unknown scene {name!r}; known scenes: {known}")
 
 
+MAX_LAYOUTS = 1024  # layouts one env flies in turn (UAVNavEnv's `layouts`): beyond it a typo
+
+
 def build_scene(name: str, layout_seed: int = 0) -> Scene:
     """A registered scene's layout, named as its spec (a harder level's
     generator is its easier one's, with another level)."""
