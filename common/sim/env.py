@@ -51,9 +51,9 @@ OUTCOMES = ("running", "crash", "arrival", "timeout")
 
 @dataclass(frozen=True)
 class _Layout:
-    """One layout and where starts and goals are drawn from in it: kept per
-    layout, as finding the free cells costs 0.2-0.9 s, where building the
-    world again costs 0.05 s and a pybullet client 28 MB kept."""
+    """One layout and the free cells its starts and goals are drawn from,
+    kept per layout: finding them costs 0.2-0.9 s, where building the world
+    again costs 0.05 s (keeping it, a pybullet client's 28 MB)."""
 
     scene: Scene
     free_mask: np.ndarray
