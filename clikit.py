@@ -118,6 +118,8 @@ MAX_LOCAL_ACTORS = 128
 EnvOpt = typer.Option("A", "--env", "-e", help="scene: A, B, C, open (or its name / gymnasium id)")
 SeedOpt = typer.Option(0, "--seed", help="seed of the first episode (episode k uses seed+k)")
 LayoutOpt = typer.Option(0, "--layout-seed", help="layout of the scene; other seeds give unseen layouts")
+LayoutsOpt = typer.Option(1, "--layouts", min=1, max=1024, help="fly the layouts --layout-seed ... +N-1 in turn "
+                          "(episode seed mod N): many unseen layouts in one evaluation")
 RunOpt = typer.Option(..., "--run", help="the run's name on the bus (letters, digits, _ and -)")
 AlgoOpt = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, htaradrq or switches a+b")
 SetOpt = typer.Option([], "--set", help="override a config field: key=value or net.key=value")
@@ -134,11 +136,11 @@ def or_fail(fn: Callable, *args):
         fail(str(e))
 
 
-def make_env(scene: str, height: int, width: int, layout_seed: int = 0):
+def make_env(scene: str, height: int, width: int, layout_seed: int = 0, layouts: int = 1):
     """The env of a scene, or one line and exit 2 for a name that is none."""
     from navctl.common.sim.env import UAVNavEnv
 
-    return or_fail(lambda: UAVNavEnv(scene, height=height, width=width, layout_seed=layout_seed))
+    return or_fail(lambda: UAVNavEnv(scene, height=height, width=width, layout_seed=layout_seed, layouts=layouts))
 
 
 def scenes(env: str, actors: int | None = None) -> list[str]:

@@ -10,8 +10,8 @@ from typing import Optional
 
 import typer
 
-from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, ConnectOpt, EnvOpt, InsecureOpt, JsonOpt, LayoutOpt, OutOpt,
-                           RunOpt, SeedOpt, SetOpt, VariantOpt, ZenohConfigOpt, bounded, check_device, diverged, fail,
+from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, ConnectOpt, EnvOpt, InsecureOpt, JsonOpt, LayoutOpt, LayoutsOpt,
+                           OutOpt, RunOpt, SeedOpt, SetOpt, VariantOpt, ZenohConfigOpt, bounded, check_device, diverged, fail,
                            give_evaluation, give_result, make_env, parse_sets, progress, run_config, scenes,
                            stop_on_signals, torch_threads)
 from navctl.common.threads import busy_beside_learner
@@ -81,7 +81,7 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
 def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                                                   help="a run folder or one of its checkpoints"),
              env: str = EnvOpt, episodes: int = typer.Option(100, min=1), seed: int = SeedOpt,
-             layout_seed: int = LayoutOpt,
+             layout_seed: int = LayoutOpt, layouts: int = LayoutsOpt,
              sub_policy: Optional[int] = typer.Option(None, "--sub-policy", min=0, help="overrule the master: "
                                                       "fly this sub-policy alone"),
              keep_margin: Optional[float] = bounded(None, (0, 1e6), "--keep-margin", help="the master keeps the "
@@ -114,7 +114,9 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
         if not cfg.algo.hierarchical:
             fail(f"--keep-margin: this {cfg.algo.name} policy has no master")
         agent.keep_margin = keep_margin
-    e = make_env(env, cfg.height, cfg.width, layout_seed)
+    if flight_map is not None and layouts > 1:
+        fail("--map draws one layout's top view: leave out --layouts")
+    e = make_env(env, cfg.height, cfg.width, layout_seed, layouts)
     flights: list[Flight] | None = [] if flight_map is not None else None   # kept only to be drawn
     result = run_episodes(e, AgentPolicy(agent), episodes, seed, flights)
     if flights is not None:
@@ -126,7 +128,7 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                        f"{result.success_rate:.0%}" + (f", {result.sub_policy_switches:.1f} hand-overs per episode"
                                                        if result.sub_policy_switches is not None else ""))
     doc = {"checkpoint": str(checkpoint.resolve(checkpoint_path)), "algo": cfg.algo.name, "env": e.scene.key,
-           "seed": seed, "layout_seed": layout_seed, "sub_policy_alone": sub_policy,
+           "seed": seed, "layout_seed": layout_seed, "layouts": layouts, "sub_policy_alone": sub_policy,
            "keep_margin": agent.keep_margin if cfg.algo.hierarchical else None, **result.to_dict()}
     if by_detour:
         doc["success_by_detour"] = success_by_detour(e, result.outcomes, seed)

@@ -9,7 +9,8 @@ from typing import Optional
 
 import typer
 
-from navctl.clikit import EnvOpt, JsonOpt, LayoutOpt, OutOpt, SeedOpt, fail, give_evaluation, give_result, make_env
+from navctl.clikit import (EnvOpt, JsonOpt, LayoutOpt, LayoutsOpt, OutOpt, SeedOpt, fail, give_evaluation, give_result,
+                           make_env)
 
 
 def env_list(as_json: bool = typer.Option(False, "--json", help="print JSON instead of a table")) -> None:
@@ -86,13 +87,13 @@ def env_show(env: str = EnvOpt, out: Path = typer.Option(Path("env.png"), "--out
 def env_rollout(env: str = EnvOpt,
                 policy: str = BaselineOpt,
                 episodes: int = typer.Option(20, min=1), seed: int = SeedOpt,
-                layout_seed: int = LayoutOpt, height: int = 144, width: int = 256,
+                layout_seed: int = LayoutOpt, layouts: int = LayoutsOpt, height: int = 144, width: int = 256,
                 as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Fly a baseline policy and print its success / collision / timeout rates."""
     from navctl.common.evaluation import run_episodes
     from navctl.common.sim.baselines import make_baseline
 
-    e = make_env(env, height, width, layout_seed)
+    e = make_env(env, height, width, layout_seed, layouts)
     try:
         pol = make_baseline(policy, e, seed)
     except ValueError as err:
@@ -100,7 +101,7 @@ def env_rollout(env: str = EnvOpt,
     result = run_episodes(e, pol, episodes, seed)
     e.close()
     give_evaluation({"env": e.scene.key, "policy": policy, "seed": seed, "layout_seed": layout_seed,
-             **result.to_dict()}, as_json, out)
+                     "layouts": layouts, **result.to_dict()}, as_json, out)
 
 
 def bench_env(as_json: bool = JsonOpt, out: Optional[Path] = OutOpt,
