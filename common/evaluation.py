@@ -208,7 +208,9 @@ def summary(doc: dict[str, Any]) -> list[str]:
     crash = doc["mean_collision_steps"]
     name = doc.get("algo") or doc.get("policy")
     lo, hi = wilson_interval(round(doc["success_rate"] * doc["episodes"]), doc["episodes"])
-    lines = [f"{doc['env']} {name}: {doc['episodes']} episodes  success {doc['success_rate']:.0%} "
+    first, n = doc.get("layout_seed", 0), doc.get("layouts", 1)
+    where = "" if (first, n) == (0, 1) else f" layout {first}" if n == 1 else f" layouts {first}-{first + n - 1}"
+    lines = [f"{doc['env']}{where} {name}: {doc['episodes']} episodes  success {doc['success_rate']:.0%} "
              f"(95 % interval {lo:.0%}-{hi:.0%})  "
              f"collision {doc['collision_rate']:.0%}  timeout {doc['timeout_rate']:.0%}  "
              f"mean return {doc['mean_return']:+.2f}  mean steps {doc['mean_steps']:.1f}  "
