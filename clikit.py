@@ -13,6 +13,7 @@ from typing import Callable, Optional
 import typer
 
 from navctl.common.files import write_atomic
+from navctl.common.sim.scenes import MAX_LAYOUTS
 
 
 class _Group(typer.core.TyperGroup):
@@ -118,7 +119,7 @@ MAX_LOCAL_ACTORS = 128
 EnvOpt = typer.Option("A", "--env", "-e", help="scene: A, B, C, open (or its name / gymnasium id)")
 SeedOpt = typer.Option(0, "--seed", help="seed of the first episode (episode k uses seed+k)")
 LayoutOpt = typer.Option(0, "--layout-seed", help="layout of the scene; other seeds give unseen layouts")
-LayoutsOpt = typer.Option(1, "--layouts", min=1, max=1024, help="fly the layouts --layout-seed ... +N-1 in turn "
+LayoutsOpt = typer.Option(1, "--layouts", min=1, max=MAX_LAYOUTS, help="fly the layouts --layout-seed ... +N-1 in turn "
                           "(episode seed mod N): many unseen layouts in one evaluation")
 RunOpt = typer.Option(..., "--run", help="the run's name on the bus (letters, digits, _ and -)")
 AlgoOpt = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, htaradrq or switches a+b")

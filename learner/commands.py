@@ -11,8 +11,8 @@ from typing import Optional
 import typer
 
 from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, ConnectOpt, EnvOpt, InsecureOpt, JsonOpt, LayoutOpt, LayoutsOpt,
-                           OutOpt, RunOpt, SeedOpt, SetOpt, VariantOpt, ZenohConfigOpt, bounded, check_device, diverged, fail,
-                           give_evaluation, give_result, make_env, parse_sets, progress, run_config, scenes,
+                           OutOpt, RunOpt, SeedOpt, SetOpt, VariantOpt, ZenohConfigOpt, bounded, check_device, diverged,
+                           fail, give_evaluation, give_result, make_env, parse_sets, progress, run_config, scenes,
                            stop_on_signals, torch_threads)
 from navctl.common.threads import busy_beside_learner
 

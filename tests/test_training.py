@@ -206,12 +206,13 @@ def test_train_and_eval_from_the_command_line(tmp_path):
     assert {"success_rate", "collision_rate", "timeout_rate", "mean_collision_steps", "episodes"} <= set(doc)
     assert doc["episodes"] == 3 and doc["algo"] == "htaradrq" and (doc["layout_seed"], doc["layouts"]) == (0, 1)
     proc = navctl("eval", "--checkpoint", str(run), "--env", "open", "--episodes", "2",
-                  "--out", str(tmp_path / "u.json"), "--layout-seed", "1000", "--layouts", "2")   # unseen layouts 1000 and 1001, one episode each
+                  "--out", str(tmp_path / "u.json"), "--layout-seed", "1000", "--layouts", "2")   # one episode each
     assert proc.returncode == 0, proc.stderr
     assert "open layouts 1000-1001 htaradrq: 2 episodes" in proc.stdout
     unseen = json.loads((tmp_path / "u.json").read_text())
     assert (unseen["layout_seed"], unseen["layouts"]) == (1000, 2)
-    proc = navctl("eval", "--checkpoint", str(run), "--env", "open", "--layouts", "2", "--map", str(tmp_path / "m.png"))
+    proc = navctl("eval", "--checkpoint", str(run), "--env", "open", "--layouts", "2",
+                  "--map", str(tmp_path / "m.png"))
     assert proc.returncode == 2 and "--map draws one layout" in proc.stderr
     proc = navctl("eval", "--checkpoint", str(tmp_path / "none"), "--env", "open")
     assert proc.returncode == 2 and "no checkpoint" in proc.stderr
