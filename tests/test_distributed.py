@@ -153,6 +153,47 @@ def test_the_distributed_learner_owes_the_master_what_the_serial_loop_does(tmp_p
     assert done.wait(60.0)
 
 
+def test_an_actor_flies_the_layouts_of_the_run_it_joins(tmp_path, monkeypatch):
+    """An actor takes its configuration from the learner's weights message:
+    a run trained on three layouts has its actor fly all three (its
+    training env is the real one, recording each reset's layout)."""
+    from navctl.actors import actor as actor_module
+
+    flown: list[int] = []
+
+    class Recording(UAVNavEnv):
+        def reset(self, *, seed=None, options=None):
+            obs, info = super().reset(seed=seed, options=options)
+            flown.append(info["layout_seed"])
+            return obs, info
+
+    monkeypatch.setattr(actor_module, "UAVNavEnv", Recording)
+    endpoint = free_tcp_endpoint()
+    cfg = preset("cpu", "drq", height=16, width=24, net=TINY_NET, batch_size=4, seed_steps=10 ** 6,
+                 total_steps=10 ** 6, layouts=3)
+    learner = Learner(cfg, LearnerOptions(run="laid", out=tmp_path / "laid", listen=[endpoint],
+                                          status_every_s=0.2), "open", 0, lambda _: None)
+    stop, done = threading.Event(), threading.Event()
+    threading.Thread(target=lambda: (learner.run(stop=stop.is_set), done.set()), daemon=True).start()
+    session = open_session("peer", connect=[endpoint])
+    actor = actor_module.Actor(actor_module.ActorSpec(run="laid", actor="a-1", env="open", seed=3,
+                                                      connect=[endpoint], batch=8), session, stop, lambda _: None)
+    flying = threading.Thread(target=actor.run, daemon=True)
+    try:
+        flying.start()
+        deadline = time.time() + 90.0
+        while len(flown) < 9 and time.time() < deadline and flying.is_alive():
+            time.sleep(0.1)
+        assert actor.cfg is not None and actor.cfg.layouts == 3
+        assert len(flown) >= 9 and set(flown) == {0, 1, 2}, flown
+    finally:
+        stop.set()
+        flying.join(30.0)
+        actor.close()
+        session.close()
+    assert done.wait(60.0)
+
+
 def malformed(n: int):
     """n hostile payloads: random bytes, truncated msgpack, another schema
     version, NaN arrays, wrong shapes, one over the size limit."""
