@@ -244,6 +244,9 @@ def experiment_run(root: Optional[Path] = ExpRootOpt, budget: Optional[int] = Bu
                    episodes: int = typer.Option(100, "--test-episodes", min=1, help="final test episodes per scene"),
                    hours: Optional[float] = bounded(None, (0.0, 10_000.0, True), help="wall-clock limit: then every run "
                                                          "checkpoints and stops, as on Ctrl-C"),
+                   threads: Optional[int] = bounded(None, (1, 1024), "--threads", help="each run's learner torch "
+                                                    "threads (default: train's own choice with one job, an equal "
+                                                    "share of the cores with several)"),
                    record: Optional[Path] = RecordOpt) -> None:
     """Train (or resume) each selected run to the budget and write its final
     tests; Ctrl-C (or --hours running out) stops every run with a checkpoint,
@@ -262,7 +265,7 @@ def experiment_run(root: Optional[Path] = ExpRootOpt, budget: Optional[int] = Bu
             typer.echo(f"{spec.name}: finished on the record ({record}), skipped (--only {spec.name} reruns it)")
         else:
             specs.append(spec)
-    launch = Launcher(actors=actors, episodes=episodes, stop=stop_on_signals())
+    launch = Launcher(actors=actors, episodes=episodes, threads=threads, stop=stop_on_signals())
     if hours is not None:
         stop_after(launch.stop, hours, typer.echo)
     done = run_all(root, specs, budget, launch, jobs, typer.echo)

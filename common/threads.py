@@ -11,10 +11,12 @@ the answer before torch is imported and prints `ThreadPlan.line()`.
 
 - torch threads = the cores left after the other busy processes, at least 1
   (`--threads` overrides it, and is honoured in every mode); the others are
-  those it starts beside itself plus those already running elsewhere on
-  the machine (its 1-minute load average, rounded down): a serial run
-  started beside a training run took two spinning threads and ran 25x
-  slower than on one;
+  those it starts beside itself plus the work already running elsewhere
+  on its cores (their busy time over a quarter of a second, in cores, rounded): a
+  serial run started beside a training run took two spinning threads and
+  ran 25x slower than on one. Not the load average, which lags by a
+  minute: a run stopped and resumed at once read the stopped run's load
+  and took one thread on two idle cores for hours;
 - where the process shares cores (others, or more threads than cores asked
   for), OpenMP waits passively (OMP_WAIT_POLICY=PASSIVE): a waiting thread
   sleeps instead of burning the core an actor needs;
@@ -30,6 +32,7 @@ import ctypes.util
 import math
 import os
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,13 +65,49 @@ def _cgroup_quota() -> float | None:
         return None
 
 
-def busy_elsewhere() -> int:
-    """Busy processes already running on the machine: its 1-minute load
-    average, rounded down (0 where the platform has none)."""
+def busy_elsewhere(window_s: float = 0.25) -> int:
+    """Cores' worth of work already running on this process's cores, measured
+    over the next `window_s` from /proc/stat and rounded (this process sleeps
+    meanwhile, so it is not counted); where there is no /proc/stat, the
+    1-minute load average rounded down, or 0."""
+    try:
+        before = Path("/proc/stat").read_text()
+        time.sleep(window_s)
+        after = Path("/proc/stat").read_text()
+        return math.floor(busy_cores(before, after, _affinity()) + 0.5)
+    except (OSError, ValueError):
+        pass
     try:
         return int(os.getloadavg()[0])
     except (OSError, AttributeError):
         return 0
+
+
+def busy_cores(before: str, after: str, cpus: set[int] | None = None) -> float:
+    """Cores busy between two readings of /proc/stat: the non-idle share of
+    each `cpuN` line's time (idle and iowait are idle; guest time is already in
+    user), summed over `cpus` (every one listed where None)."""
+    def times(text: str) -> dict[int, tuple[int, int]]:
+        out = {}
+        for line in text.splitlines():
+            name, *fields = line.split() or [""]
+            if name.startswith("cpu") and name[3:].isdigit():
+                v = [int(f) for f in fields[:8]]
+                out[int(name[3:])] = (sum(v), v[3] + v[4])   # (all, idle + iowait)
+        return out
+
+    t0, t1 = times(before), times(after)
+    if not t1:
+        raise ValueError("no cpuN lines in /proc/stat")
+    busy = 0.0
+    for cpu in t1.keys() & t0.keys() & (cpus if cpus is not None else t1.keys()):
+        total, idle = t1[cpu][0] - t0[cpu][0], t1[cpu][1] - t0[cpu][1]
+        busy += (total - idle) / total if total > 0 else 0.0
+    return busy
+
+
+def _affinity() -> set[int] | None:
+    return os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
 
 
 @dataclass(frozen=True)
@@ -78,7 +117,7 @@ class ThreadPlan:
     others: int        # busy processes it starts beside itself
     torch_threads: int
     requested: bool    # --threads gave the count
-    elsewhere: int = 0  # busy processes already running on the machine
+    elsewhere: int = 0  # cores' worth of work already running on its cores
 
     @property
     def shared(self) -> bool:
@@ -86,7 +125,7 @@ class ThreadPlan:
         return self.others + self.elsewhere > 0 or self.torch_threads > self.cores
 
     def line(self) -> str:
-        load = f" and {self.elsewhere} elsewhere (load average)" if self.elsewhere else ""
+        load = f" and {self.elsewhere} busy elsewhere" if self.elsewhere else ""
         why = "--threads" if self.requested else \
             f"{self.cores} core(s) less {self.others} busy process(es) beside it{load}, at least 1"
         wait = "passive (cores shared)" if self.shared else "active (cores to itself)"
@@ -95,7 +134,7 @@ class ThreadPlan:
 
 def decide(role: str, others: int = 0, requested: int | None = None, cores: int | None = None,
            elsewhere: int | None = None) -> ThreadPlan:
-    """`elsewhere` defaults to what the machine's load says (`busy_elsewhere`)."""
+    """`elsewhere` defaults to what the cores are busy with now (`busy_elsewhere`)."""
     cores = available_cores() if cores is None else cores
     elsewhere = busy_elsewhere() if elsewhere is None else elsewhere
     threads = requested if requested is not None else max(1, cores - others - elsewhere)

@@ -199,8 +199,9 @@ def test_runs_train_two_at_a_time_resume_to_a_larger_budget_and_write_their_test
     test = json.loads((root / "sac-B-s0" / "test-B.json").read_text())
     assert test["episodes"] == 3 and test["algo"] == "sac" and test["env"] == "B"
     first = row["steps"]        # actors overshoot a budget by what is in flight
-    resumed = navctl(*args, "--budget", str(first + 300)).stdout       # resumes, does not restart
+    resumed = navctl(*args, "--budget", str(first + 300), "--threads", "1").stdout   # resumes, does not restart
     assert "train sac on B" in resumed and " on A " not in resumed, "resumed on its own scene"
+    assert "learner: 1 torch thread(s) (--threads)" in resumed, "--threads reaches the run's learner"
     row = next(r for r in json.loads(navctl("experiment", "plan", "--root", str(root), "--record", str(kept),
                                             "--json").stdout)["runs"] if r["name"] == "sac-B-s0")
     assert row["steps"] >= first + 300 and row["tests_done"] == ["B"]

@@ -7,9 +7,11 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
 
+from navctl.common import threads
 from navctl.common.threads import decide, keep_freed_memory
 
 
@@ -25,15 +27,60 @@ def test_threads_are_the_cores_left_after_the_busy_processes():
 
 
 def test_a_machine_busy_with_other_work_leaves_fewer_threads_that_do_not_spin(monkeypatch):
-    """Processes this one did not start count too (the load average): two
-    spinning threads beside three other busy processes ran 25x slower."""
+    """Work this process did not start counts too: two spinning threads
+    beside three other busy processes ran 25x slower."""
     busy = decide("serial", others=0, cores=2, elsewhere=3)
     assert busy.torch_threads == 1 and busy.shared
     assert busy.line() == ("serial: 1 torch thread(s) (2 core(s) less 0 busy process(es) beside it and 3 "
-                           "elsewhere (load average), at least 1); OpenMP wait passive (cores shared)")
+                           "busy elsewhere, at least 1); OpenMP wait passive (cores shared)")
     assert decide("serial", others=0, cores=16, elsewhere=3).torch_threads == 13
-    monkeypatch.setattr(os, "getloadavg", lambda: (3.7, 2.0, 1.0))   # what the machine's load says, by default
+    monkeypatch.setattr(threads, "busy_elsewhere", lambda: 3)   # what the cores are busy with, by default
     assert decide("serial", cores=2).elsewhere == 3 and decide("serial", cores=8).torch_threads == 5
+
+
+# Two readings of /proc/stat 1 s (100 ticks per cpu) apart: cpu0 fully busy
+# (user + system), cpu1 idle but for 25 ticks of user, cpu2 all iowait.
+_STAT_0 = """cpu  3000 0 600 9000 100 0 0 0 0 0
+cpu0 1000 0 200 3000 0 0 0 0 0 0
+cpu1 1000 0 200 3000 0 0 0 0 0 0
+cpu2 1000 0 200 3000 100 0 0 0 0 0
+intr 12345 0 0
+
+ctxt 999
+"""
+_STAT_1 = """cpu  3125 0 650 9075 200 0 0 0 0 0
+cpu0 1075 0 225 3000 0 0 0 0 0 0
+cpu1 1025 0 200 3075 0 0 0 0 0 0
+cpu2 1000 0 200 3000 200 0 0 0 0 0
+intr 12400 0 0
+ctxt 1200
+"""
+
+
+def test_the_busy_cores_are_read_per_cpu_from_proc_stat():
+    assert threads.busy_cores(_STAT_0, _STAT_1) == pytest.approx(1.25)          # idle and iowait are idle
+    assert threads.busy_cores(_STAT_0, _STAT_1, {1, 2}) == pytest.approx(0.25)  # only the cpus it may run on
+    with pytest.raises(ValueError):
+        threads.busy_cores("", "intr 1\n")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="Linux's /proc/stat")
+def test_work_elsewhere_counts_while_it_runs_and_not_once_it_stops():
+    """The 1-minute load average, read before, still counted a run stopped a
+    moment earlier (a resumed run took one thread on two idle cores) and
+    not one started a moment before; the cores' busy time now does neither."""
+    before = threads.busy_elsewhere()
+    if before >= threads.available_cores():
+        pytest.skip("every core is busy already: one more process cannot show")
+    spin = subprocess.Popen([sys.executable, "-c", "import time\nend = time.time() + 30\nwhile time.time() < end: pass"])
+    try:
+        time.sleep(0.3)
+        during = threads.busy_elsewhere()   # a core's worth of work, started 0.3 s ago
+    finally:
+        spin.kill()
+        spin.wait()
+    after = threads.busy_elsewhere()
+    assert during >= before + 1 and after <= during - 1, (before, during, after)
 
 
 def _run(code: str, env: dict[str, str], prefix: list[str] = ()) -> subprocess.CompletedProcess:
