@@ -228,7 +228,10 @@ class Bus:
         self.status = P.decode(sample.payload.to_bytes(), "learner_status")
 
     def _on_stats(self, sample) -> None:
-        msg = P.decode(sample.payload.to_bytes(), "stats")
+        try:
+            msg = P.decode(sample.payload.to_bytes(), "stats")
+        except P.ProtocolError:
+            return  # a test's own malformed stats: the learner's count is what it checks
         self.stats[msg.actor] = msg
 
     def wait(self, what, timeout: float = 90.0, procs=()):
@@ -240,7 +243,10 @@ class Bus:
             if value:
                 return value
             time.sleep(0.1)
-        raise AssertionError(f"timed out; status {self.status}, stats {sorted(self.stats)}")
+        own = {a: (s.pid, s.incarnation, s.restarts, s.env_steps, s.applied_version)
+               for a, s in sorted(self.stats.items()) if not a.startswith("made-up")}
+        raise AssertionError(f"timed out; status {self.status}, {len(self.stats)} actors' stats, "
+                             f"the test's own (pid, incarnation, restarts, env steps, applied version): {own}")
 
     def close(self) -> None:
         for s in self.subs:
@@ -267,7 +273,8 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
     actors reconnect; SIGTERM stops the supervisor and every actor."""
     endpoint, out, run = free_tcp_endpoint(), tmp_path / "run", "itest"
     learner_cmd = [NAVCTL, "learner", "up", "--run", run, "--env", "open", "--out", str(out), "--listen", endpoint,
-                   "--steps", "1000000", "--publish-every", "5", "--set", "seed_steps=100", *TINY_SETS]
+                   "--steps", "1000000", "--publish-every", "5", "--set", "seed_steps=100",
+                   "--set", "replay_ratio=0.25", *TINY_SETS]
     popen = lambda cmd: subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # noqa
     actors = popen([NAVCTL, "actors", "--n", "2", "--run", run, "--env", "open", "--connect", endpoint,
                     "--prefix", "t", "--no-evaluators"])
@@ -311,6 +318,12 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
         bus.wait(lambda: bus.status.rejected >= sent, procs=(learner, actors))
         assert bus.status.rejected == sent == bus.status.rejects["malformed"]
         bus.wait(lambda: bus.status.updates > updates, procs=(learner, actors))
+        # kill an actor: the supervisor restarts it, and the new process flies and sends
+        pid = ids["t-0"]["pid"]
+        os.kill(pid, signal.SIGKILL)
+        bus.wait(lambda: bus.stats["t-0"].restarts == 1 and bus.stats["t-0"].pid != pid, procs=(learner, actors))
+        steps = bus.stats["t-0"].env_steps
+        bus.wait(lambda: bus.stats["t-0"].env_steps > steps + 50, procs=(learner, actors))
         # a peer that speaks the protocol and lies, every class, while training runs
         rss = memory_mb(learner.pid)
         current = next(r.ok for r in bus.session.get(bus.keys.weights, timeout=2.0) if r.ok is not None)
@@ -322,12 +335,12 @@ def test_learner_up_actors_status_restarts_and_resume(tmp_path):
         print("hostile peer:", lies, outcome)
         assert {k: outcome["rejects"].get(k, 0) for k in want} == want
         assert all(n >= 3 for n in outcome["actor_rejected"].values()), "each actor refused the forged weights"
-        # kill an actor: the supervisor restarts it
-        pid = ids["t-0"]["pid"]
-        os.kill(pid, signal.SIGKILL)
-        bus.wait(lambda: bus.stats["t-0"].restarts == 1 and bus.stats["t-0"].pid != pid, procs=(learner, actors))
-        steps = bus.stats["t-0"].env_steps
-        bus.wait(lambda: bus.stats["t-0"].env_steps > steps + 50, procs=(learner, actors))
+        # the honest actors fly on once the learner has taken the made-up actors' 1,200 transitions
+        # (well-formed, from ids it cannot tell from real ones) at its replay ratio: 8-48 s on 2 cores
+        steps, t0 = {a: bus.stats[a].env_steps for a in ("t-0", "t-1")}, time.monotonic()
+        bus.wait(lambda: all(bus.stats[a].env_steps > n + 50 for a, n in steps.items()), timeout=300,
+                 procs=(learner, actors))
+        print(f"the honest actors flew on {time.monotonic() - t0:.0f} s after the attack")
         assert bus.status.lost_batches == 0  # the dead process lost what it had not sent, and no more
         # SIGINT: the learner checkpoints and exits; the actors wait for it
         learner.send_signal(signal.SIGINT)

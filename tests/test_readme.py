@@ -338,8 +338,11 @@ def test_readme_flying(tmp_path):
         print(frames[-1])
         last = frames[-1]
         assert len(frames) >= 5 and "vehicle   px4 OFFBOARD ARMED" in last and "bridge    ACTIVE" in last
-        assert re.search(r"pilot     yaw rate +[-+]\d+\.\d deg/s  speed 1\.00 m/s  sub-policy \d", last), last
-        assert re.search(r"attention .{4}  (\d\.\d\d ){4}", last) and "goal      (1.00, 2.50)" in last
+        # the pilot flies toward the goal; by the last frame it may have reached it and hold there
+        flies = r"pilot     yaw rate +[-+]\d+\.\d deg/s  speed 1\.00 m/s  sub-policy \d"
+        flying = [f for f in frames if re.search(flies, f)]
+        assert flying and re.search(r"attention .{4}  (\d\.\d\d ){4}", flying[-1]), last
+        assert re.search(r"pilot     (yaw rate|HOLD \(arrived\))", last) and "goal      (1.00, 2.50)" in last, last
         assert float(re.search(r"observation (\d+\.\d)/s", last).group(1)) > 5 and "decisions (newest last)" in last
         # Foxglove: the recorder's channels and schemas, and live messages on each stream of a flight
         from navctl.deploy.recorder import channels
