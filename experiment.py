@@ -438,8 +438,23 @@ RATES = ("success_rate", "collision_rate", "timeout_rate")   # a test's outcomes
 
 
 def _tests(root: Path, spec: RunSpec) -> dict[tuple[str, int], dict]:
+    """The run's current final tests, each naming its checkpoint relative to
+    `root` (`<run>/checkpoints/step_N`): the record travels to machines where
+    the root lives elsewhere, and a path of the machine that tested it would
+    say nothing there."""
     folder = root / spec.name
-    return {(s, k): json.loads(test_file(folder, s, k).read_text()) for s, k in spec.tests if _tested(folder, s, k)}
+    tests = {(s, k): json.loads(test_file(folder, s, k).read_text()) for s, k in spec.tests if _tested(folder, s, k)}
+    for doc in tests.values():
+        if doc.get("checkpoint"):
+            doc["checkpoint"] = _relative(Path(doc["checkpoint"]), root)
+    return tests
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(root.resolve()))
+    except ValueError:   # tested elsewhere than under root: kept as it was
+        return str(path)
 
 
 # ---------------------------------------------------------------------------

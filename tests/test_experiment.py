@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -86,6 +87,9 @@ def test_hard_runs_train_serially_and_report_intervals_and_verdicts(tmp_path):
     record = json.loads((out / "results.json").read_text())
     assert record["protocol"] == "hard" and record["tests"]["drq-B-hard-s0"]["B-hard/0"]["crash_steps"] == \
         drq["crash_steps"]
+    # the record names each tested checkpoint within the root, not by this machine's path to it
+    assert Path(drq["checkpoint"]).is_absolute() and record["tests"]["drq-B-hard-s0"]["B-hard/0"]["checkpoint"] == \
+        f"drq-B-hard-s0/checkpoints/{Path(drq['checkpoint']).name}"
     # the record is the hard protocol's: the paper's report never writes over it, nor reads it
     bad = navctl("experiment", "report", "--root", str(root), "--budget", "300", "--out", str(out), check=False)
     assert bad.returncode == 2 and "of the 'hard' protocol, not 'paper'" in bad.stderr
