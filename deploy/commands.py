@@ -234,7 +234,7 @@ def goal_cmd(xy: str = typer.Argument(..., help="X,Y in metres (ENU, the vehicle
 
 @deploy_app.command()
 def fly(env: str = typer.Option("B", "--env"), checkpoint_path: Optional[Path] = typer.Option(
-            None, "--checkpoint", "-c", help="default: the shipped htaradrq-ENV-cpu (else htaradrq-A-cpu; `navctl models`)"),
+            None, "--checkpoint", "-c", help="default: the scene's best-tested shipped model (else scene A's; `navctl models`)"),
         seed: int = typer.Option(0, help="the episode (start and goal) to fly"),
         autopilot: str = typer.Option("px4", help="px4 or ardupilot conventions for the simulated autopilot"),
         runtime: str = typer.Option("torch", help="torch, or onnx (pass the .onnx file as --checkpoint)"),

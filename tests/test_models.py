@@ -144,7 +144,7 @@ def test_a_scene_flies_its_best_shipped_model_and_one_without_flies_scene_as(tmp
     whatever its variant; a scene with none, scene A's best."""
     from navctl.deploy.models import ENV_VAR, for_scene
 
-    for name, env, success in (("htaradrq-B-cpu", "B", 0.82), ("htaradrq-fast-x-B-cpu", "B", 0.9),
+    for name, env, success in (("htaradrq-B-cpu", "B", 0.82), ("htaradrq-fast-x-B-cpu", "B", 0.99),
                                ("drq-B-cpu", "B", 0.85), ("htaradrq-A-cpu", "A", 0.98), ("broken-A-cpu", "A", None)):
         (tmp_path / name / "checkpoints").mkdir(parents=True)
         (tmp_path / name / "checkpoints" / "latest").write_text("step_000000001")
