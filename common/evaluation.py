@@ -45,6 +45,9 @@ class EvalResult:
     # those lay outside the camera's horizontal view: a crash the policy could not see coming
     crash_bearings_deg: list[float] = field(default_factory=list, repr=False)
     crashes_out_of_view: int = 0
+    # per timeout, metres from the goal at the time limit: a policy that orbits the goal just
+    # outside the arrival radius (Eq. 7 has paid it the whole approach) reads as values a little over it
+    timeout_goal_distances: list[float] = field(default_factory=list, repr=False)
     # a hierarchical policy's share of the steps flown by each sub-policy, over all
     # episodes and over the last LAST_STEPS steps of the crashed ones (None without one)
     sub_policy_share: list[float] | None = None
@@ -77,7 +80,7 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0,
     Each episode's `Flight` is appended to `flights` where given."""
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
-    outcomes, returns, steps, bearings = [], [], [], []
+    outcomes, returns, steps, bearings, short = [], [], [], [], []
     flown: dict[int, int] = {}
     before_crash: dict[int, int] = {}
     switches = 0
@@ -103,6 +106,8 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0,
         outcomes.append(info["outcome"])
         if flights is not None:
             flights.append(Flight(np.array(env.path), starts, flown_by, info["outcome"]))
+        if info["outcome"] == "timeout":
+            short.append(round(info["distance"], 2))
         if info.get("obstacle_bearing") is not None:
             bearings.append(round(math.degrees(info["obstacle_bearing"]), 1))
         returns.append(total)
@@ -115,6 +120,7 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0,
                       mean_return=float(np.mean(returns)), mean_steps=float(np.mean(steps)),
                       outcomes=outcomes, crash_steps=crash_steps, crash_bearings_deg=bearings,
                       crashes_out_of_view=sum(abs(b) > env.cfg.hfov_deg / 2 for b in bearings),
+                      timeout_goal_distances=short,
                       sub_policy_share=_shares(flown, n_sub), sub_policy_share_before_crash=_shares(before_crash, n_sub),
                       sub_policy_switches=switches / episodes if flown else None)
 
@@ -216,7 +222,9 @@ def summary(doc: dict[str, Any]) -> list[str]:
              f"mean return {doc['mean_return']:+.2f}  mean steps {doc['mean_steps']:.1f}  "
              f"steps to crash {'-' if crash is None else f'{crash:.1f}'}"
              + (f"  crashes out of the camera's view {doc['crashes_out_of_view']}"
-                if doc.get("crash_bearings_deg") else "")]
+                if doc.get("crash_bearings_deg") else "")
+             + (f"  timeouts end {float(np.median(doc['timeout_goal_distances'])):.1f} m from the goal (median)"
+                if doc.get("timeout_goal_distances") else "")]
     if doc.get("sub_policy_share"):
         lines.append(f"  steps flown by sub-policy {doc['sub_policy_share']}; in the last {LAST_STEPS} steps of "
                      f"crashes {doc['sub_policy_share_before_crash'] or '-'}; "

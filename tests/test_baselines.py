@@ -47,6 +47,32 @@ def test_run_episodes_counts_outcomes_and_keeps_each_flight(make_env):
     assert np.isfinite(result.mean_return)
 
 
+class Circling:
+    """Full yaw rate for ever: a circle of about a metre round the start."""
+
+    def reset(self) -> None: ...
+
+    def act(self, obs):
+        return np.array([1.0], dtype=np.float32)
+
+
+def test_each_timeout_records_how_far_from_the_goal_it_ended(make_env):
+    """A circle that never reaches the goal times out every episode, and each
+    timeout says how far from the goal the time limit caught it (at least the
+    start's distance less the circle's width); arrivals record none."""
+    env = make_env("open")
+    flights = []
+    circling = run_episodes(env, Circling(), 3, seed=0, flights=flights)
+    assert circling.outcomes == ["timeout"] * 3 and len(circling.timeout_goal_distances) == 3
+    assert circling.timeout_goal_distances[-1] == pytest.approx(
+        float(np.hypot(*(np.array(env.goal) - flights[-1].path[-1]))), abs=0.01)
+    assert min(circling.timeout_goal_distances) > env.cfg.min_separation - 3.0
+    from navctl.common.evaluation import summary
+    assert "timeouts end" in summary({**circling.to_dict(), "env": "open", "algo": "circling"})[0]
+    greedy = run_episodes(env, GreedyPolicy(env), 3, seed=0)
+    assert greedy.outcomes == ["arrival"] * 3 and greedy.timeout_goal_distances == []
+
+
 def test_unknown_baseline_is_refused(make_env):
     with pytest.raises(ValueError, match="greedy, random, planner"):
         make_baseline("oracle", make_env("open"))
