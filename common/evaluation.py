@@ -80,7 +80,7 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0,
     Each episode's `Flight` is appended to `flights` where given."""
     if episodes < 1:
         raise ValueError("episodes must be at least 1")
-    outcomes, returns, steps, bearings, short = [], [], [], [], []
+    outcomes, returns, steps, bearings, timeout_distances = [], [], [], [], []
     flown: dict[int, int] = {}
     before_crash: dict[int, int] = {}
     switches = 0
@@ -107,7 +107,7 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0,
         if flights is not None:
             flights.append(Flight(np.array(env.path), starts, flown_by, info["outcome"]))
         if info["outcome"] == "timeout":
-            short.append(round(info["distance"], 2))
+            timeout_distances.append(round(info["distance"], 2))
         if info.get("obstacle_bearing") is not None:
             bearings.append(round(math.degrees(info["obstacle_bearing"]), 1))
         returns.append(total)
@@ -120,7 +120,7 @@ def run_episodes(env: UAVNavEnv, policy: Policy, episodes: int, seed: int = 0,
                       mean_return=float(np.mean(returns)), mean_steps=float(np.mean(steps)),
                       outcomes=outcomes, crash_steps=crash_steps, crash_bearings_deg=bearings,
                       crashes_out_of_view=sum(abs(b) > env.cfg.hfov_deg / 2 for b in bearings),
-                      timeout_goal_distances=short,
+                      timeout_goal_distances=timeout_distances,
                       sub_policy_share=_shares(flown, n_sub), sub_policy_share_before_crash=_shares(before_crash, n_sub),
                       sub_policy_switches=switches / episodes if flown else None)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from navctl.common.evaluation import run_episodes
+from navctl.common.evaluation import run_episodes, summary
 from navctl.common.sim.baselines import GreedyPolicy, make_baseline
 
 
@@ -67,7 +67,6 @@ def test_each_timeout_records_how_far_from_the_goal_it_ended(make_env):
     assert circling.timeout_goal_distances[-1] == pytest.approx(
         float(np.hypot(*(np.array(env.goal) - flights[-1].path[-1]))), abs=0.01)
     assert min(circling.timeout_goal_distances) > env.cfg.min_separation - 3.0
-    from navctl.common.evaluation import summary
     assert "timeouts end" in summary({**circling.to_dict(), "env": "open", "algo": "circling"})[0]
     greedy = run_episodes(env, GreedyPolicy(env), 3, seed=0)
     assert greedy.outcomes == ["arrival"] * 3 and greedy.timeout_goal_distances == []
