@@ -8,7 +8,8 @@ K = 1 is exactly DrQ's target. With `shared_target_trunk` (the fast
 variant) the estimates are the K snapshots' Q heads on the Polyak target's
 trunk features. For each estimate k,
 V_k(s') = min(Q1, Q2)_k(s', a') - alpha * log pi(a'|s') with one a' ~ pi(s')
-shared by all k, and Q_target = r + gamma * (1 - terminated) * mean_k V_k(s').
+shared by all k (without the alpha term where `backup_entropy` is off), and
+Q_target = r + gamma * (1 - terminated) * mean_k V_k(s').
 A time-limit truncation is not terminal: it bootstraps like any other step.
 
 Every gradient step goes through `checked_step`: a loss or gradient norm that
@@ -114,7 +115,8 @@ class SubLearner:
         for critic in self.estimates():
             tf = shared if shared is not None else critic.encode(view, next_state)[0]
             q1, q2 = critic.q(tf, a_next)
-            values.append(torch.min(q1, q2) - self.alpha * log_pi)  # Eq. 3
+            soft = self.alpha * log_pi if self.cfg.backup_entropy else 0.0
+            values.append(torch.min(q1, q2) - soft)  # Eq. 3
         v = torch.stack(values).mean(0)
         return reward + self.cfg.gamma * (1.0 - terminated) * v
 
