@@ -134,9 +134,11 @@ def test_shift_stays_within_the_pad_and_is_shared_by_the_window():
     assert all(abs(d) <= 4 * 24 + 4 for d in diffs)  # at most pad rows and pad columns away
 
 
-@pytest.mark.parametrize("k", [1, 3])
-def test_averaged_target_is_the_mean_over_k_estimates(k):
-    cfg = tiny("adrq", averaged_k=k)
+@pytest.mark.parametrize("k, backup", [(1, True), (3, True), (3, False)])
+def test_averaged_target_is_the_mean_over_k_estimates(k, backup):
+    """Eq. 2's mean of K soft values (Eq. 3), or of the bare min Q where
+    `backup_entropy` is off: the critic then values the rewards alone."""
+    cfg = tiny("adrq", averaged_k=k, backup_entropy=backup, alpha=0.5)
     learner = SubLearner(cfg)
     for i, net in enumerate(learner.estimates()):  # make the K estimates differ
         with torch.no_grad():
@@ -153,7 +155,7 @@ def test_averaged_target_is_the_mean_over_k_estimates(k):
     for critic in learner.estimates():
         f, _ = critic.features(b.next_frames, b.next_state)
         q1, q2 = critic.q(f, a_next)
-        values.append(torch.min(q1, q2) - cfg.alpha * log_pi)
+        values.append(torch.min(q1, q2) - (cfg.alpha * log_pi if backup else 0.0))
     want = b.reward + cfg.gamma * (1 - b.terminated) * sum(values) / k
     torch.testing.assert_close(got, want.detach())
     torch.testing.assert_close(got[6:], b.reward[6:])  # terminal: no bootstrap
