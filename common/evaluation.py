@@ -10,6 +10,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from navctl.common.algorithm.config import TrainConfig
 from navctl.common.sim.env import OUTCOMES, UAVNavEnv
 
 
@@ -208,6 +209,20 @@ def mean_difference_interval(a: list[float], b: list[float]) -> tuple[float, flo
     return d - half, d + half
 
 
+def soft_value(entropies: list[float], cfg: TrainConfig) -> dict[str, Any]:
+    """The flights' mean entropy per step and, at a fixed temperature, the
+    bonus alpha * H a soft target adds to every step's reward, and that over
+    the 1 / (1 - gamma) steps of the discount's horizon: an episode that goes
+    on (a time limit bootstraps) is worth this much beside Eq. 7's +1 for
+    arriving."""
+    h = float(np.mean(entropies))
+    bonus = None if cfg.auto_alpha else cfg.alpha * h
+    return {"entropy_per_step": round(h, 4), "alpha": None if cfg.auto_alpha else cfg.alpha,
+            "bonus_per_step": None if bonus is None else round(bonus, 4),
+            "bonus_over_horizon": None if bonus is None else round(bonus / (1 - cfg.gamma), 2),
+            "in_critic_target": cfg.backup_entropy}
+
+
 def summary(doc: dict[str, Any]) -> list[str]:
     """The lines a person reads of one evaluation result (a `navctl eval` or
     `env rollout` document)."""
@@ -231,6 +246,12 @@ def summary(doc: dict[str, Any]) -> list[str]:
                      f"{doc.get('sub_policy_switches') or 0:.1f} hand-overs per episode"
                      + (f" (master overruled: sub-policy {doc['sub_policy_alone']} alone)"
                         if doc.get("sub_policy_alone") is not None else ""))
+    if soft := doc.get("soft_value"):
+        lines.append(f"  entropy of the flying policy {soft['entropy_per_step']:.2f} per step"
+                     + ("" if soft["bonus_per_step"] is None else
+                        f": a soft target pays alpha * H = {soft['bonus_per_step']:.3f} a step, "
+                        f"{soft['bonus_over_horizon']:.1f} over the discount's horizon, against the arrival's +1")
+                     + ("" if soft["in_critic_target"] else " (this critic's target leaves it out: backup_entropy off)"))
     for row in doc.get("success_by_detour", []):
         hi = row["detour"][1]
         lines.append(f"  detour {row['detour'][0]:g}-{'' if hi is None else f'{hi:g}'}: {row['episodes']} "

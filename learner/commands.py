@@ -91,14 +91,16 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                                             "shortest free path detours from the straight line"),
              flight_map: Optional[Path] = typer.Option(None, "--map", help="also draw the episodes on the "
                                                        "scene's top view, coloured by the sub-policy flying (PNG)"),
+             entropy: bool = typer.Option(False, "--entropy", help="also measure the flying policy's entropy at "
+                                          "every step: what a soft target (Eq. 3) pays for an episode going on"),
              as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Evaluate a trained policy: success / collision / timeout rates (Figure 6),
     flight steps of collision episodes (Table II), mean return, the bearing
     of every obstacle hit, and for a hierarchical policy how its master
     shares the flying among the sub-policies."""
     from navctl.common.algorithm import checkpoint
-    from navctl.common.algorithm.agent import AgentPolicy
-    from navctl.common.evaluation import Flight, run_episodes, success_by_detour
+    from navctl.common.algorithm.agent import AgentPolicy, EntropyProbe
+    from navctl.common.evaluation import Flight, run_episodes, soft_value, success_by_detour
 
     try:
         agent = checkpoint.load_agent(checkpoint_path, seed=seed)
@@ -118,7 +120,8 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
         fail("--map draws one layout's top view: leave out --layouts")
     e = make_env(env, cfg.height, cfg.width, layout_seed, layouts)
     flights: list[Flight] | None = [] if flight_map is not None else None   # kept only to be drawn
-    result = run_episodes(e, AgentPolicy(agent), episodes, seed, flights)
+    policy = EntropyProbe(agent) if entropy else AgentPolicy(agent)
+    result = run_episodes(e, policy, episodes, seed, flights)
     if flights is not None:
         from navctl.common.figures import flights_figure
 
@@ -130,6 +133,8 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
     doc = {"checkpoint": str(checkpoint.resolve(checkpoint_path)), "algo": cfg.algo.name, "env": e.scene.key,
            "seed": seed, "layout_seed": layout_seed, "layouts": layouts, "sub_policy_alone": sub_policy,
            "keep_margin": agent.keep_margin if cfg.algo.hierarchical else None, **result.to_dict()}
+    if isinstance(policy, EntropyProbe):
+        doc["soft_value"] = soft_value(policy.entropies, cfg)
     if by_detour:
         doc["success_by_detour"] = success_by_detour(e, result.outcomes, seed)
     e.close()
@@ -223,7 +228,7 @@ def _alone(ck: Path, env: str, episodes: int) -> dict:
     """A checkpoint's success on the training evaluations' episodes, with its
     master and with each sub-policy alone (the master overruled)."""
     from navctl.common.algorithm import checkpoint
-    from navctl.common.algorithm.agent import AgentPolicy
+    from navctl.common.algorithm.agent import AgentPolicy, EntropyProbe
     from navctl.common.evaluation import EVAL_SEED, run_episodes
 
     agent = checkpoint.load_agent(ck)

@@ -281,6 +281,24 @@ def test_to_u8_quantises_like_the_replay():
     assert to_u8(d).tolist() == [[0, 128, 255, 255]]
 
 
+def test_a_narrow_policys_entropy_is_its_gaussians():
+    """Agent.entropy of a policy with mean 0 and std 0.01 everywhere: tanh is
+    the identity there, so the entropy is the Gaussian's 0.5 log(2 pi e s^2)."""
+    from navctl.common.algorithm.networks import LOG_STD_MAX, LOG_STD_MIN
+
+    cfg = tiny("htaradrq")
+    agent = Agent.fresh(cfg)
+    std = 0.01
+    raw = math.atanh(2 * (math.log(std) - LOG_STD_MIN) / (LOG_STD_MAX - LOG_STD_MIN) - 1)
+    last = agent.subs[1].actor.net[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([0.0, raw]))
+    agent.reset({"depth": np.random.default_rng(0).random((cfg.height, cfg.width)), "state": np.zeros(3)})
+    torch.manual_seed(0)
+    assert agent.entropy(1, samples=4096) == pytest.approx(0.5 * math.log(2 * math.pi * math.e * std ** 2), abs=0.02)
+
+
 def test_weights_blob_round_trip_and_refusals():
     cfg = tiny("htaradrq")
     src, dst = Agent.fresh(cfg, seed=1), Agent.fresh(cfg, seed=2)

@@ -101,6 +101,25 @@ def test_eval_shows_how_the_master_shares_the_flying_and_can_be_overruled(tmp_pa
     assert bad.returncode == 2 and "sub-policies 0-2" in bad.stderr
 
 
+def test_eval_measures_what_a_soft_target_pays_for_the_flight_going_on():
+    """`--entropy`: the flying sub-policy's entropy per step and alpha times
+    it, per step and over the 1 / (1 - gamma) horizon, beside the same
+    flights (the probe's samples do not move the deterministic actions)."""
+    from test_cli import navctl
+
+    model = str(MODELS / "htaradrq-C-cpu")
+    args = ("eval", "-c", model, "--env", "C", "--episodes", "2", "--seed", "0")
+    plain = json.loads(navctl(*args, "--json").stdout)
+    probed = json.loads(navctl(*args, "--entropy", "--json").stdout)
+    assert "soft_value" not in plain and probed["outcomes"] == plain["outcomes"]
+    assert probed["mean_return"] == plain["mean_return"]
+    soft = probed["soft_value"]
+    assert soft["alpha"] == 0.1 and soft["in_critic_target"] is True and -5 < soft["entropy_per_step"] < 0.7
+    assert soft["bonus_per_step"] == pytest.approx(0.1 * soft["entropy_per_step"], abs=1e-4)
+    assert soft["bonus_over_horizon"] == pytest.approx(soft["bonus_per_step"] / (1 - 0.99), abs=0.01)
+    assert "a soft target pays alpha * H" in navctl(*args, "--entropy").stdout
+
+
 def test_an_installed_package_finds_its_models_without_a_path(tmp_path):
     """`pip install .` (not editable) carries the shipped models as package
     data: from a folder far from the checkout, `navctl models` lists them

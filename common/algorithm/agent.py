@@ -18,7 +18,7 @@ from navctl.common.algorithm.networks import Master, SubPolicy
 # largest is 1.5 after 100k steps): weights beyond this are not a policy.
 MAX_ABS_WEIGHT = 1e3
 
-__all__ = ["Agent", "AgentPolicy", "Decision", "Mode", "to_u8"]
+__all__ = ["Agent", "AgentPolicy", "Decision", "EntropyProbe", "Mode", "to_u8"]
 
 
 class Agent(Acting):
@@ -90,3 +90,28 @@ class Agent(Acting):
     def sub_action(self, k: int, deterministic: bool) -> tuple[np.ndarray, np.ndarray | None]:
         action, weights = self.subs[k].act(*self._tensors(), deterministic=deterministic)
         return action[0].cpu().numpy(), None if weights is None else weights[0].cpu().numpy()
+
+    def entropy(self, k: int, samples: int = 64) -> float:
+        """E[-log pi_k(a|s)] of sub-policy k at the current window and state, a
+        mean over `samples` actions: what Eq. 3's soft value pays its critic
+        (times alpha) for this step, beside the reward."""
+        frames, state = self._tensors()
+        with torch.no_grad():
+            feats, _ = self.subs[k].critic.features(frames, state)
+            _, log_pi = self.subs[k].actor.sample(feats.expand(samples, -1))
+        return -float(log_pi.mean())
+
+
+class EntropyProbe(AgentPolicy):
+    """An `AgentPolicy` that also records, at every step it flies, the flying
+    sub-policy's entropy (`Agent.entropy`): how much a soft target values an
+    episode going on."""
+
+    def __init__(self, agent: Agent):
+        super().__init__(agent)
+        self.entropies: list[float] = []
+
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        action = super().act(obs)
+        self.entropies.append(self.agent.entropy(self.agent.k))
+        return action
