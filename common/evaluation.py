@@ -227,7 +227,7 @@ def summary(doc: dict[str, Any]) -> list[str]:
     """The lines a person reads of one evaluation result (a `navctl eval` or
     `env rollout` document)."""
     crash = doc["mean_collision_steps"]
-    name = doc.get("algo") or doc.get("policy")
+    name = (doc.get("algo") or doc.get("policy")) + (" (sampled actions)" if doc.get("actions") == "sampled" else "")
     lo, hi = wilson_interval(round(doc["success_rate"] * doc["episodes"]), doc["episodes"])
     first, n = doc.get("layout_seed", 0), doc.get("layouts", 1)
     where = "" if (first, n) == (0, 1) else f" layout {first}" if n == 1 else f" layouts {first}-{first + n - 1}"

@@ -91,6 +91,8 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                                             "shortest free path detours from the straight line"),
              flight_map: Optional[Path] = typer.Option(None, "--map", help="also draw the episodes on the "
                                                        "scene's top view, coloured by the sub-policy flying (PNG)"),
+             sampled: bool = typer.Option(False, "--sampled", help="act with sampled actions, as training "
+                                          "episodes do (the master still greedy), not each sub-policy's mean"),
              entropy: bool = typer.Option(False, "--entropy", help="also measure the flying policy's entropy at "
                                           "every step: what a soft target (Eq. 3) pays for an episode going on"),
              as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
@@ -120,7 +122,12 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
         fail("--map draws one layout's top view: leave out --layouts")
     e = make_env(env, cfg.height, cfg.width, layout_seed, layouts)
     flights: list[Flight] | None = [] if flight_map is not None else None   # kept only to be drawn
-    policy = EntropyProbe(agent) if entropy else AgentPolicy(agent)
+    mode = "explore" if sampled else "eval"
+    if sampled:
+        import torch
+
+        torch.manual_seed(seed)   # the same seed samples the same actions
+    policy = EntropyProbe(agent, mode) if entropy else AgentPolicy(agent, mode)
     result = run_episodes(e, policy, episodes, seed, flights)
     if flights is not None:
         from navctl.common.figures import flights_figure
@@ -132,7 +139,8 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
                                                        if result.sub_policy_switches is not None else ""))
     doc = {"checkpoint": str(checkpoint.resolve(checkpoint_path)), "algo": cfg.algo.name, "env": e.scene.key,
            "seed": seed, "layout_seed": layout_seed, "layouts": layouts, "sub_policy_alone": sub_policy,
-           "keep_margin": agent.keep_margin if cfg.algo.hierarchical else None, **result.to_dict()}
+           "keep_margin": agent.keep_margin if cfg.algo.hierarchical else None,
+           "actions": "sampled" if sampled else "mean", **result.to_dict()}
     if isinstance(policy, EntropyProbe):
         doc["soft_value"] = soft_value(policy.entropies, cfg)
     if by_detour:

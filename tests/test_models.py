@@ -101,10 +101,12 @@ def test_eval_shows_how_the_master_shares_the_flying_and_can_be_overruled(tmp_pa
     assert bad.returncode == 2 and "sub-policies 0-2" in bad.stderr
 
 
-def test_eval_measures_what_a_soft_target_pays_for_the_flight_going_on():
+def test_eval_measures_what_a_soft_target_pays_and_flies_sampled_actions():
     """`--entropy`: the flying sub-policy's entropy per step and alpha times
     it, per step and over the 1 / (1 - gamma) horizon, beside the same
-    flights (the probe's samples do not move the deterministic actions)."""
+    flights (the probe's samples do not move the deterministic actions);
+    `--sampled` flies sampled actions as training does, the same ones for
+    the same seed."""
     from test_cli import navctl
 
     model = str(MODELS / "htaradrq-C-cpu")
@@ -118,6 +120,9 @@ def test_eval_measures_what_a_soft_target_pays_for_the_flight_going_on():
     assert soft["bonus_per_step"] == pytest.approx(0.1 * soft["entropy_per_step"], abs=1e-4)
     assert soft["bonus_over_horizon"] == pytest.approx(soft["bonus_per_step"] / (1 - 0.99), abs=0.01)
     assert "a soft target pays alpha * H" in navctl(*args, "--entropy").stdout
+    sampled = [json.loads(navctl(*args, "--sampled", "--json").stdout) for _ in range(2)]
+    assert sampled[0]["actions"] == "sampled" and plain["actions"] == "mean"
+    assert sampled[0]["mean_return"] == sampled[1]["mean_return"] != plain["mean_return"]   # seeded, not the mean
 
 
 def test_an_installed_package_finds_its_models_without_a_path(tmp_path):

@@ -107,8 +107,8 @@ class EntropyProbe(AgentPolicy):
     sub-policy's entropy (`Agent.entropy`): how much a soft target values an
     episode going on."""
 
-    def __init__(self, agent: Agent):
-        super().__init__(agent)
+    def __init__(self, agent: Agent, mode: Mode = "eval"):
+        super().__init__(agent, mode)
         self.entropies: list[float] = []
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
