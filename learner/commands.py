@@ -236,7 +236,7 @@ def _alone(ck: Path, env: str, episodes: int) -> dict:
     """A checkpoint's success on the training evaluations' episodes, with its
     master and with each sub-policy alone (the master overruled)."""
     from navctl.common.algorithm import checkpoint
-    from navctl.common.algorithm.agent import AgentPolicy, EntropyProbe
+    from navctl.common.algorithm.agent import AgentPolicy
     from navctl.common.evaluation import EVAL_SEED, run_episodes
 
     agent = checkpoint.load_agent(ck)

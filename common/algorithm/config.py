@@ -166,9 +166,9 @@ class TrainConfig:
     alpha: float = 0.1                   # fixed temperature (Table I)
     # Eq. 3's soft value -alpha log pi(a'|s') in the critic's target (SAC's form); False: the critic
     # values Eq. 7's rewards alone and the entropy only shapes the actor's loss (jaxrl's SAC
-    # `backup_entropy=False`). The soft bonus pays every step an episode lasts, and a time limit that
-    # bootstraps never ends it: near the goal it can outweigh the arrival's +1 (docs/results.md,
-    # "Why C's policies orbit the goal")
+    # `backup_entropy=False`). The soft bonus pays every step an episode lasts, which near the goal
+    # can outweigh the arrival's +1; measured on C, it is not what makes policies orbit the goal
+    # (docs/results.md, "Why C's policies orbit the goal")
     backup_entropy: bool = True
     auto_alpha: bool = False             # tune alpha towards target entropy -|A| instead
     tau: float = 0.01                    # Polyak rate of the target critic
