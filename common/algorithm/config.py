@@ -170,7 +170,9 @@ class TrainConfig:
     # can outweigh the arrival's +1; measured on C, it is not what makes policies orbit the goal
     # (docs/results.md, "Why C's policies orbit the goal")
     backup_entropy: bool = True
-    auto_alpha: bool = False             # tune alpha towards target entropy -|A| instead
+    # tune alpha towards target entropy -|A| instead (DrQ's setting): the narrower policy's mean is
+    # closer to the actions training flies, and on C fewer seeds orbit the goal (docs/results.md)
+    auto_alpha: bool = False
     tau: float = 0.01                    # Polyak rate of the target critic
     actor_every: int = 2                 # actor (and alpha) update period, as DrQ
     target_every: int = 2                # Polyak update period, as DrQ
