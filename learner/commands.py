@@ -122,10 +122,11 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
         fail("--map draws one layout's top view: leave out --layouts")
     e = make_env(env, cfg.height, cfg.width, layout_seed, layouts)
     flights: list[Flight] | None = [] if flight_map is not None else None   # kept only to be drawn
-    mode = "explore" if sampled else "eval"
+    mode = "eval"
     if sampled:
         import torch
 
+        mode = "explore"
         torch.manual_seed(seed)   # the same seed samples the same actions
     policy = EntropyProbe(agent, mode) if entropy else AgentPolicy(agent, mode)
     result = run_episodes(e, policy, episodes, seed, flights)
