@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import typer
 
@@ -137,11 +137,13 @@ def or_fail(fn: Callable, *args):
         fail(str(e))
 
 
-def make_env(scene: str, height: int, width: int, layout_seed: int = 0, layouts: int = 1):
-    """The env of a scene, or one line and exit 2 for a name that is none."""
+def make_env(scene: str, layout_seed: int = 0, layouts: int = 1, **options: Any):
+    """The env of a scene (`options`: UAVNavEnv's keywords, such as a
+    policy's TrainConfig.env_options()), or one line and exit 2 for a name
+    that is none."""
     from navctl.common.sim.env import UAVNavEnv
 
-    return or_fail(lambda: UAVNavEnv(scene, height=height, width=width, layout_seed=layout_seed, layouts=layouts))
+    return or_fail(lambda: UAVNavEnv(scene, layout_seed=layout_seed, layouts=layouts, **options))
 
 
 def scenes(env: str, actors: int | None = None) -> list[str]:

@@ -400,7 +400,7 @@ def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = 
             raise ValueError(f"{out} holds something other than a shipped model: choose another --out")
         shutil.rmtree(out / runfolder.CHECKPOINTS, ignore_errors=True)  # replacing a shipped model
     cfg = checkpoint.config_of(cks[-1])
-    env = UAVNavEnv(run["env"], height=cfg.height, width=cfg.width)
+    env = UAVNavEnv(run["env"], **cfg.env_options())
 
     def fly(ck: Path, seed: int):
         return run_episodes(env, AgentPolicy(checkpoint.load_agent(ck, seed=seed)), episodes, seed)
@@ -585,7 +585,7 @@ def _attention(root: Path, out: Path, tests: dict, drawable: set[str]) -> list[s
         name = f"htaradrq-{scene}-s0"
         if (scene, 0) in tests[name] and name in drawable:
             agent = checkpoint.load_agent(root / name)
-            env = UAVNavEnv(scene, height=agent.cfg.height, width=agent.cfg.width)
+            env = UAVNavEnv(scene, **agent.cfg.env_options())
             for moment in MOMENTS:
                 attention_moment(agent, env, 0, moment, out / f"attention-{scene}-{moment}.png")
             env.close()

@@ -327,7 +327,7 @@ class Actor:
             self.apply_weights()
 
     def train_forever(self) -> None:
-        env = UAVNavEnv(self.spec.env, height=self.cfg.height, width=self.cfg.width, layouts=self.cfg.layouts)
+        env = UAVNavEnv(self.spec.env, layouts=self.cfg.layouts, **self.cfg.env_options())
         self.batcher = ExperienceBatcher(self.spec.actor, self.incarnation, lambda: self.version)
 
         def step_hook(d) -> None:
@@ -347,7 +347,7 @@ class Actor:
             env.close()
 
     def evaluate_forever(self) -> None:
-        env = UAVNavEnv(self.spec.env, height=self.cfg.height, width=self.cfg.width)
+        env = UAVNavEnv(self.spec.env, **self.cfg.env_options())
         next_eval = self.cfg.eval_every  # one that starts late catches up once, then keeps the beat
         try:
             while not self.stop.is_set():

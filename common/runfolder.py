@@ -58,13 +58,18 @@ def holds_run(out: Path) -> bool:
     return (Path(out) / CHECKPOINTS / "latest").exists()
 
 
+def normalisation_of(env: str, cfg: TrainConfig) -> Normalisation:
+    """What a run of `cfg` over the scenes `env` records of its observations."""
+    return Normalisation.of(env, cfg.height, cfg.width, cfg.net.frames, distance_input=cfg.distance_input)
+
+
 def create(out: Path, cfg: TrainConfig, env: str, seed: int, mode: str, run: str | None = None) -> RunMeta:
     """Start a run in `out`: its config and metadata, each written whole.
     Refused where `out` already holds a run (resume it, or choose another)."""
     out = Path(out)
     if holds_run(out):
         raise RunError(f"{out} already holds a run: pass --resume or another --out")
-    meta = RunMeta(cfg.algo.name, env, seed, mode, Normalisation.of(env, cfg.height, cfg.width, cfg.net.frames), run)
+    meta = RunMeta(cfg.algo.name, env, seed, mode, normalisation_of(env, cfg), run)
     write_atomic(out / CONFIG, cfg.to_json())
     write_atomic(out / META, meta.to_json())
     return meta
@@ -86,7 +91,7 @@ def read(out: Path, cfg: TrainConfig | None = None) -> RunMeta:
         else:
             if cfg is None:
                 cfg = TrainConfig.from_dict(json.loads((Path(out) / CONFIG).read_text()))
-            obs = Normalisation.of(env, cfg.height, cfg.width, cfg.net.frames)
+            obs = normalisation_of(env, cfg)
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise RunError(f"{path}: no observation normalisation can be read or rebuilt for it: {e}") from None
     return RunMeta(algo, env, seed, str(doc.get("mode", "serial")), obs, doc.get("run"))

@@ -126,15 +126,17 @@ class PilotCore:
                  distance_scale: float | None = None):
         pilot.validate()
         norm, cfg = policy.observation, policy.cfg
-        if (norm.height, norm.width, norm.frames) != (cfg.height, cfg.width, cfg.net.frames):
-            raise ValueError(f"the model's normalisation ({norm.height}x{norm.width}, {norm.frames} frames) "
-                             f"does not match its networks ({cfg.height}x{cfg.width}, {cfg.net.frames} frames)")
+        if (norm.height, norm.width, norm.frames, norm.distance_input) != (cfg.height, cfg.width, cfg.net.frames,
+                                                                         cfg.distance_input):
+            raise ValueError(f"the model's normalisation ({norm.height}x{norm.width}, {norm.frames} frames, "
+                             f"{norm.distance_input} distance) does not match its networks ({cfg.height}x{cfg.width}, "
+                             f"{cfg.net.frames} frames, {cfg.distance_input} distance)")
         self.agent, self.cfg, self.p = policy.agent, cfg, pilot
         if distance_scale is None:
             self.scene, self.distance_scale = norm.scale_for(scene)
         else:
             self.scene, self.distance_scale = "given", within("distance scale (m)", distance_scale, 1e-3, 1e4)
-        self.max_range = norm.max_range
+        self.max_range, self.distance_input = norm.max_range, norm.distance_input
         self.decisions = 0
         self.window_open = False
 
@@ -145,7 +147,7 @@ class PilotCore:
         depth = resize_nearest(np.clip(depth / self.max_range, 0.0, 1.0), self.cfg.height, self.cfg.width)
         dx, dy = goal[0] - obs.position[0], goal[1] - obs.position[1]
         beta = wrap(math.atan2(dy, dx) - obs.yaw)
-        state = state_vector(math.hypot(dx, dy), wrap(obs.yaw), beta, self.distance_scale)
+        state = state_vector(math.hypot(dx, dy), wrap(obs.yaw), beta, self.distance_scale, self.distance_input)
         return {"depth": depth.astype(np.float32)[None], "state": state}
 
     def decide(self, obs: P.Observation, goal: tuple[float, float], fresh: bool) -> Verdict:

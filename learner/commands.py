@@ -120,7 +120,7 @@ def eval_cmd(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c",
         agent.keep_margin = keep_margin
     if flight_map is not None and layouts > 1:
         fail("--map draws one layout's top view: leave out --layouts")
-    e = make_env(env, cfg.height, cfg.width, layout_seed, layouts)
+    e = make_env(env, layout_seed, layouts, **cfg.env_options())
     flights: list[Flight] | None = [] if flight_map is not None else None   # kept only to be drawn
     mode = "eval"
     if sampled:
@@ -241,7 +241,7 @@ def _alone(ck: Path, env: str, episodes: int) -> dict:
     from navctl.common.evaluation import EVAL_SEED, run_episodes
 
     agent = checkpoint.load_agent(ck)
-    e = make_env(env, agent.cfg.height, agent.cfg.width, 0)
+    e = make_env(env, **agent.cfg.env_options())
     rates = []
     for k in [None, *range(agent.cfg.n_sub_policies)]:
         agent.overrule = k
@@ -265,7 +265,7 @@ def plot_attention(checkpoint_path: Path = typer.Option(..., "--checkpoint", "-c
         agent = checkpoint.load_agent(checkpoint_path, seed=seed)
     except checkpoint.CheckpointError as e:
         fail(str(e))
-    e = make_env(env, agent.cfg.height, agent.cfg.width, 0)
+    e = make_env(env, **agent.cfg.env_options())
     attention_moment(agent, e, seed, moment, out)
     e.close()
     typer.echo(f"wrote {out}")

@@ -43,8 +43,8 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
         runfolder.create(out, cfg, env_name, seed, "serial")
         state = {}
     log(algo.replay.describe())
-    env = UAVNavEnv(env_name, height=cfg.height, width=cfg.width, layouts=cfg.layouts)
-    eval_env = UAVNavEnv(env_name, height=cfg.height, width=cfg.width)
+    env = UAVNavEnv(env_name, layouts=cfg.layouts, **cfg.env_options())
+    eval_env = UAVNavEnv(env_name, **cfg.env_options())
     c = algo.counters
     metrics = Metrics(out, total=cfg.total_steps, seed_steps=cfg.seed_steps, log=log, start_step=c.env_steps,
                       start_updates=sum(c.sub_updates))

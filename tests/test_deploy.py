@@ -9,6 +9,7 @@ values so its bounds are checked exactly, not by racing a noisy machine.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -485,7 +486,7 @@ def test_a_model_flies_with_the_normalisation_it_was_trained_with(tmp_path):
     assert policy.observation.scenes == "B"
     pilot, wrong = PilotCore(policy, PilotConfig()), PilotCore(load_policy(MODEL.parent / "htaradrq-B-cpu"),
                                                              PilotConfig(), "A")
-    env = UAVNavEnv("B", height=policy.cfg.height, width=policy.cfg.width)
+    env = UAVNavEnv("B", **policy.cfg.env_options())
     twin = AgentPolicy(checkpoint.load_agent(MODEL.parent / "htaradrq-B-cpu"))
     obs, _ = env.reset(seed=3)
     twin.reset()
@@ -504,6 +505,32 @@ def test_a_model_flies_with_the_normalisation_it_was_trained_with(tmp_path):
             break
     env.close()
     assert same >= 10 and differ > 0, (same, differ)
+
+
+def test_the_pilot_gives_a_model_the_goal_distance_as_it_was_trained(tmp_path):
+    """A model trained with distance_input=sqrt carries it in its record; the
+    pilot builds the state the env built in training (sqrt(d / scale)), and a
+    record that disagrees with the model's config is refused."""
+    from navctl.common import runfolder
+    from navctl.common.sim.env import UAVNavEnv
+
+    cfg = preset("cpu", "htaradrq", distance_input="sqrt")
+    run = tmp_path / "run"
+    runfolder.create(run, cfg, "C", 0, "serial")
+    checkpoint.save(run, 5, Agent.fresh(cfg).modules(), {}, {}, cfg)
+    checkpoint.save_policy(run, tmp_path / "shipped")
+    policy = load_policy(tmp_path / "shipped")
+    assert policy.observation.distance_input == "sqrt"
+    core, env = PilotCore(policy, PilotConfig()), UAVNavEnv("C", **cfg.env_options())
+    obs, _ = env.reset(seed=2)
+    raw = P.Observation(VEHICLE, 0, 0.0, env.world.depth(env.x, env.y, env.yaw).astype(np.float32),
+                        float(env.cfg.far), np.array([env.x, env.y, 1.5]), env.yaw)
+    state = core.observation(raw, (float(env.goal[0]), float(env.goal[1])))["state"]
+    env.close()
+    assert state == pytest.approx(obs["state"], abs=1e-6) and state[0] > 0.2   # sqrt: far above d / 56.6
+    linear = runfolder.normalisation_of("C", preset("cpu", "htaradrq"))
+    with pytest.raises(ValueError, match="linear distance. does not match its networks .* sqrt distance"):
+        PilotCore(dataclasses.replace(policy, observation=linear), PilotConfig())
 
 
 def test_a_checkpoint_says_how_to_fly_it_or_is_refused(tmp_path):

@@ -345,6 +345,20 @@ def test_bad_scene_and_options_raise(make_env):
         make_env("open").step(np.array([0.0], np.float32))
 
 
+def test_the_goal_distance_enters_the_state_as_chosen(make_env):
+    """The paper's d / scale by default; sqrt(d / scale) with
+    distance_input="sqrt", on the same episode, and nothing else changed."""
+    linear, rooted = make_env("C", height=36, width=64), make_env("C", height=36, width=64, distance_input="sqrt")
+    (a, info), (b, _) = linear.reset(seed=5), rooted.reset(seed=5)
+    for _ in range(6):
+        assert b["state"][0] == pytest.approx(math.sqrt(a["state"][0]), abs=1e-6)
+        assert a["state"][0] == pytest.approx(min(1.0, info["distance"] / linear.scene.diagonal), abs=1e-6)
+        assert np.array_equal(a["state"][1:], b["state"][1:]) and np.array_equal(a["depth"], b["depth"])
+        (a, _, _, _, info), (b, *_) = (e.step(np.array([0.3], np.float32)) for e in (linear, rooted))
+    with pytest.raises(ValueError, match="distance_input must be one of linear, sqrt, got 'log'"):
+        make_env("C", distance_input="log")
+
+
 def test_sensor_realism_options(make_env):
     scene = custom_scene(wall(6.1, -10, 6.1, 10, 3.0, 0.2))
     opts = {"start": (0, 0), "yaw": 0.0, "goal": (-10, 0)}

@@ -34,7 +34,7 @@ def test_a_shipped_model_beats_greedy_on_fresh_episodes_as_its_record_says(name,
     assert agent.cfg.algo.name == name.split("-")[0] == record["algo"]
     size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
     assert size < 8 * 2 ** 20, "shipped policies are policy-only checkpoints"
-    env = make_env(record["env"], height=agent.cfg.height, width=agent.cfg.width)
+    env = make_env(record["env"], **agent.cfg.env_options())
     n = FRESH_EPISODES
     learned = round(n * run_episodes(env, AgentPolicy(agent), n, seed=FRESH_SEED).success_rate)
     greedy = round(n * run_episodes(env, make_baseline("greedy", env), n, seed=FRESH_SEED).success_rate)
@@ -53,7 +53,7 @@ def test_a_shipped_models_record_is_what_eval_measures(name, make_env):
     folder = MODELS / name
     record = json.loads((folder / "EVAL.json").read_text())
     agent = checkpoint.load_agent(folder)
-    env = make_env(record["env"], height=agent.cfg.height, width=agent.cfg.width)
+    env = make_env(record["env"], **agent.cfg.env_options())
     measured = run_episodes(env, AgentPolicy(agent), record["episodes"], seed=record["seed"])
     assert abs(measured.success_rate - record["success_rate"]) <= 0.02, (measured.success_rate, record)
 

@@ -468,3 +468,32 @@ def test_training_flies_its_layouts_in_turn_and_evaluates_on_the_first(tmp_path,
     for bad in (0, 1025):
         with pytest.raises(ValueError, match="layouts must be"):
             preset("cpu", "drq", layouts=bad)
+
+
+def test_training_with_the_square_root_distance_flies_and_records_it(tmp_path, monkeypatch):
+    """`distance_input=sqrt`: the serial loop's training and evaluation envs
+    both give the policy sqrt(d / scale), and the run, its checkpoints and
+    `navctl eval` of them keep it; a name no one would mean is refused."""
+    from navctl.common.sim.env import UAVNavEnv
+    from navctl.learner import serial
+
+    seen: list[float] = []
+
+    class Recording(UAVNavEnv):   # the real env, telling what distance each episode starts at
+        def reset(self, *, seed=None, options=None):
+            obs, info = super().reset(seed=seed, options=options)
+            seen.append(float(obs["state"][0]) - (info["distance"] / self.scene.diagonal) ** 0.5)
+            return obs, info
+
+    monkeypatch.setattr(serial, "UAVNavEnv", Recording)
+    train_serial(quick("drq", distance_input="sqrt"), "C", tmp_path / "run", seed=0, log=quiet)
+    assert len(seen) > 3 and max(map(abs, seen)) < 1e-6
+    assert checkpoint.config_of(tmp_path / "run").distance_input == "sqrt"
+    assert runfolder.read(tmp_path / "run").observation.distance_input == "sqrt"
+    assert checkpoint.normalisation(tmp_path / "run").distance_input == "sqrt"
+    proc = subprocess.run([NAVCTL, "eval", "-c", str(tmp_path / "run"), "--env", "C", "--episodes", "2",
+                           "--seed", "0", "--out", str(tmp_path / "t.json")], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    for bad in ("log", "", None):
+        with pytest.raises(ValueError, match="distance_input must be"):
+            preset("cpu", "drq", distance_input=bad)

@@ -14,6 +14,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, get_type_hints
 
+from navctl.common.sim.observation import check_distance_input
 from navctl.common.sim.scenes import MAX_LAYOUTS
 
 
@@ -204,9 +205,17 @@ class TrainConfig:
     aug_queries: int = 2                 # DrQ M: augmented observations per critic loss
     shared_target_trunk: bool = False    # Eq. 2's K estimates: K Q-head pairs on the Polyak target's one trunk
     replay_ratio: float = 1.0            # sub-policy updates per env step after the seed phase (Table I: 1)
+    # the goal distance in the state as d / scale (the paper) or sqrt(d / scale), which resolves the
+    # last metres where C's policies circle the goal (navctl.common.sim.observation.DISTANCE_INPUTS)
+    distance_input: str = "linear"
     eval_every: int = 5_000
     eval_episodes: int = 40
     checkpoint_every: int = 5_000
+
+    def env_options(self) -> dict[str, Any]:
+        """UAVNavEnv's keywords for an env whose observations this config's
+        policy reads: its image size and how the goal distance enters the state."""
+        return {"height": self.height, "width": self.width, "distance_input": self.distance_input}
 
     def validate(self) -> None:
         """ValueError naming the first field that is of the wrong type or out
@@ -230,6 +239,7 @@ class TrainConfig:
             raise ValueError(f"layouts must be in [1, {MAX_LAYOUTS}], got {self.layouts!r}")
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2")
+        check_distance_input(self.distance_input)
         if self.net.encoder_dtype not in ENCODER_DTYPES:
             raise ValueError(f"net.encoder_dtype must be one of {', '.join(ENCODER_DTYPES)}, "
                              f"got {self.net.encoder_dtype!r}")

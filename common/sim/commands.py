@@ -22,7 +22,7 @@ def env_list(as_json: bool = typer.Option(False, "--json", help="print JSON inst
 
     rows = []
     for spec in SCENES.values():
-        env = make_env(spec.key, 36, 64, 0)
+        env = make_env(spec.key, height=36, width=64)
         d = env.describe()
         env.close()
         rows.append({"key": spec.key, "id": spec.env_id, "name": spec.name, "size_m": d["size_m"],
@@ -66,7 +66,7 @@ def env_show(env: str = EnvOpt, out: Path = typer.Option(Path("env.png"), "--out
     from navctl.common.figures import env_figure
     from navctl.common.sim.baselines import make_baseline
 
-    e = make_env(env, height, width, layout_seed)
+    e = make_env(env, layout_seed, height=height, width=width)
     obs, info = e.reset(seed=seed)
     try:
         pilot = make_baseline(policy, e, seed)
@@ -93,7 +93,7 @@ def env_rollout(env: str = EnvOpt,
     from navctl.common.evaluation import run_episodes
     from navctl.common.sim.baselines import make_baseline
 
-    e = make_env(env, height, width, layout_seed, layouts)
+    e = make_env(env, layout_seed, layouts, height=height, width=width)
     try:
         pol = make_baseline(policy, e, seed)
     except ValueError as err:
@@ -125,7 +125,7 @@ def demo(out: Path = typer.Option(Path("runs/demo"), "--out"),
 
     typer.echo(f"{'scene':<18}{'policy':<8}{'success':>8}{'collision':>10}{'timeout':>8}")
     for key in ("A", "B", "C"):
-        e = make_env(key, 36, 64, 0)
+        e = make_env(key, height=36, width=64)
         for name in ("greedy", "random"):
             r = run_episodes(e, make_baseline(name, e), episodes, seed=0)
             typer.echo(f"{key + ' ' + SCENES[key].name:<18}{name:<8}{r.success_rate:>8.0%}"

@@ -243,7 +243,8 @@ class UAVNavEnv(gym.Env):
         np.clip(depth, 0.0, 1.0, out=depth)
         if cfg.depth_dropout > 0:
             depth[self.np_random.random(depth.shape) < cfg.depth_dropout] = 0.0
-        state = state_vector(self._distance(), self.yaw, self.bearing(), self.scene.diagonal)
+        state = state_vector(self._distance(), self.yaw, self.bearing(), self.scene.diagonal,
+                             self.cfg.distance_input)
         return {"depth": depth[None], "state": state}
 
     def _info(self, outcome: str) -> dict[str, Any]:

@@ -32,6 +32,8 @@ class EnvConfig:
     max_range: float | None = None  # m; beyond reads as max range (1.0)
     depth_noise: float = 0.0        # std of multiplicative Gaussian noise
     depth_dropout: float = 0.0      # probability a pixel reads 0 (no return)
+    # how the goal distance enters the state (navctl.common.sim.observation.DISTANCE_INPUTS)
+    distance_input: str = "linear"
 
     @property
     def max_step_reward(self) -> float:
@@ -51,4 +53,7 @@ class EnvConfig:
             raise ValueError(f"max_range must lie in (0, far={self.far}], got {self.max_range}")
         if not 0 <= self.depth_dropout < 1 or self.depth_noise < 0:
             raise ValueError("depth_dropout must lie in [0, 1) and depth_noise be >= 0")
+        from navctl.common.sim.observation import check_distance_input  # it imports this module
+
+        check_distance_input(self.distance_input)
 

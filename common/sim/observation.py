@@ -4,8 +4,9 @@ record of it every model carries (Normalisation). Pure python and numpy:
 the pilot on a companion computer imports it without pybullet or torch.
 
 An observation is {"depth": (1, H, W) float32 in [0, 1] (metres / max
-range, clipped), "state": (STATE_SIZE,) float32 [d / scale, yaw / pi,
-beta / pi]}; the policy's input is the window of the last T of them.
+range, clipped), "state": (STATE_SIZE,) float32 [d / scale (or its square
+root), yaw / pi, beta / pi]}; the policy's input is the window of the last T
+of them.
 """
 
 from __future__ import annotations
@@ -22,14 +23,28 @@ STATE_SIZE = 3
 # the state's observation space
 STATE_LOW = np.array([0.0, -1.0, -1.0], np.float32)
 STATE_HIGH = np.array([1.0, 1.0, 1.0], np.float32)
+# How the goal distance enters the state. "linear", the paper's d / scale, gives the last
+# metres of a large scene almost nothing (on C, 1 and 2 m read 0.018 and 0.035), where
+# policies circle the goal; "sqrt", sqrt(d / scale), gives them three times the room
+# (0.133 and 0.188) and keeps 0 at the goal and 1 at the scene's diagonal.
+DISTANCE_INPUTS = ("linear", "sqrt")
 
 
-def state_vector(distance: float, yaw: float, bearing: float, distance_scale: float) -> np.ndarray:
-    """The state part of an observation: [d / scale clipped to 1, yaw / pi,
-    beta / pi] (yaw and the goal bearing beta in radians, wrapped to
-    [-pi, pi]). The env and the pilot both build it here, so the policy sees
-    the same numbers in training and in flight."""
-    return np.array([min(1.0, distance / distance_scale), yaw / math.pi, bearing / math.pi], np.float32)
+def check_distance_input(value: object) -> None:
+    if value not in DISTANCE_INPUTS:
+        raise ValueError(f"distance_input must be one of {', '.join(DISTANCE_INPUTS)}, got {value!r}")
+
+
+def state_vector(distance: float, yaw: float, bearing: float, distance_scale: float,
+                 distance_input: str = "linear") -> np.ndarray:
+    """The state part of an observation: [d / scale clipped to 1 (its square
+    root for `distance_input` "sqrt"), yaw / pi, beta / pi] (yaw and the goal
+    bearing beta in radians, wrapped to [-pi, pi]). The env and the pilot
+    both build it here, so the policy sees the same numbers in training and
+    in flight."""
+    d = min(1.0, distance / distance_scale)
+    return np.array([math.sqrt(d) if distance_input == "sqrt" else d, yaw / math.pi, bearing / math.pi],
+                    np.float32)
 
 
 @dataclass(frozen=True)
@@ -37,8 +52,8 @@ class Normalisation:
     """What a model needs to see the world as it did in training, recorded
     with it (run.json, every checkpoint, the ONNX metadata): the goal
     distance that reads 1.0 for each scene it was trained on (the scene's
-    site diagonal), the depth that reads 1.0, and the input's resolution and
-    frame window. A pilot or replay flying the model reads it instead of
+    site diagonal) and how the distance enters the state, the depth that
+    reads 1.0, and the input's resolution and frame window. A pilot or replay flying the model reads it instead of
     trusting a `--env` flag to match."""
 
     distance_scale: dict[str, float]   # scene -> m (its diagonal)
@@ -46,6 +61,7 @@ class Normalisation:
     height: int
     width: int
     frames: int
+    distance_input: str = "linear"     # DISTANCE_INPUTS; records from before it was a choice are linear
 
     def __post_init__(self) -> None:
         scales = self.distance_scale
@@ -57,6 +73,7 @@ class Normalisation:
             raise ValueError(f"max_range must be a positive length, got {self.max_range!r}")
         if not all(isinstance(v, int) and v > 0 for v in (self.height, self.width, self.frames)):
             raise ValueError("height, width and frames must be positive integers")
+        check_distance_input(self.distance_input)
 
     @property
     def scenes(self) -> str:
@@ -91,7 +108,8 @@ class Normalisation:
             raise ValueError(f"not an observation normalisation: {e}") from None
 
     @classmethod
-    def of(cls, env: str, height: int, width: int, frames: int, config: EnvConfig | None = None) -> "Normalisation":
+    def of(cls, env: str, height: int, width: int, frames: int, config: EnvConfig | None = None,
+           distance_input: str = "linear") -> "Normalisation":
         """The normalisation of a run over the comma list of scenes `env`."""
         from navctl.common.sim.scenes import build_scene
 
@@ -101,4 +119,4 @@ class Normalisation:
         names = list(dict.fromkeys(e.strip() for e in env.split(",") if e.strip()))
         scenes = {n: build_scene(n) for n in names}
         return cls({s.key: s.diagonal for s in scenes.values()}, depth_range([s.key for s in scenes.values()], c),
-                   height, width, frames)
+                   height, width, frames, distance_input)
