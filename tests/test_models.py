@@ -123,6 +123,8 @@ def test_eval_measures_what_a_soft_target_pays_and_flies_sampled_actions():
     sampled = [json.loads(navctl(*args, "--sampled", "--json").stdout) for _ in range(2)]
     assert sampled[0]["actions"] == "sampled" and plain["actions"] == "mean"
     assert sampled[0]["mean_return"] == sampled[1]["mean_return"] != plain["mean_return"]   # seeded, not the mean
+    both = json.loads(navctl(*args, "--sampled", "--entropy", "--json").stdout)   # the probe draws its own samples
+    assert both["mean_return"] == sampled[0]["mean_return"] and both["outcomes"] == sampled[0]["outcomes"]
 
 
 def test_an_installed_package_finds_its_models_without_a_path(tmp_path):

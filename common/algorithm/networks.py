@@ -175,11 +175,12 @@ class Actor(nn.Module):
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
         return mu, log_std
 
-    def sample(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """A reparameterised action in [-1, 1] and its log-probability."""
+    def sample(self, feats: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised action in [-1, 1] and its log-probability (the
+        noise from `generator`, torch's global one when None)."""
         mu, log_std = self(feats)
         std = log_std.exp()
-        u = mu + std * torch.randn_like(mu)
+        u = mu + std * torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
         a = torch.tanh(u)
         log_prob = (-0.5 * ((u - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
         log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1, keepdim=True)
