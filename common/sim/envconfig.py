@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from navctl.common.sim.observation import check_distance_input
+
 
 @dataclass(frozen=True)
 class EnvConfig:
@@ -53,7 +55,5 @@ class EnvConfig:
             raise ValueError(f"max_range must lie in (0, far={self.far}], got {self.max_range}")
         if not 0 <= self.depth_dropout < 1 or self.depth_noise < 0:
             raise ValueError("depth_dropout must lie in [0, 1) and depth_noise be >= 0")
-        from navctl.common.sim.observation import check_distance_input  # it imports this module
-
         check_distance_input(self.distance_input)
 

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from navctl.common.sim.envconfig import EnvConfig
+if TYPE_CHECKING:
+    from navctl.common.sim.envconfig import EnvConfig
 
 STATE_SIZE = 3
 # the state's observation space
@@ -111,9 +112,8 @@ class Normalisation:
     def of(cls, env: str, height: int, width: int, frames: int, config: EnvConfig | None = None,
            distance_input: str = "linear") -> "Normalisation":
         """The normalisation of a run over the comma list of scenes `env`."""
-        from navctl.common.sim.scenes import build_scene
-
-        from navctl.common.sim.scenes import depth_range
+        from navctl.common.sim.envconfig import EnvConfig
+        from navctl.common.sim.scenes import build_scene, depth_range
 
         c = config or EnvConfig()
         names = list(dict.fromkeys(e.strip() for e in env.split(",") if e.strip()))
