@@ -338,7 +338,7 @@ class Actor:
         try:
             while not self.stop.is_set():
                 ep = run_episode(env, self.agent, self.batcher, int(self.rng.integers(2 ** 31)), self.mode,
-                                 step_hook)
+                                 step_hook, self.cfg.greedy_episode(self.episodes))
                 self.count_episode(ep.info["outcome"])
                 self.returns.append(ep.ret)
         except Stopped:

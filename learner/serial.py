@@ -84,7 +84,8 @@ def train_serial(cfg: TrainConfig, env_name: str, out: Path, seed: int = 0, resu
 
     while c.env_steps < cfg.total_steps and not stop():
         segments = algo.replay.master.added if algo.replay.master is not None else 0
-        ep = run_episode(env, agent, algo.replay, seed * 1_000_003 + c.episodes, mode, after_step)
+        ep = run_episode(env, agent, algo.replay, seed * 1_000_003 + c.episodes, mode, after_step,
+                         cfg.greedy_episode(c.episodes))
         if cfg.algo.hierarchical and c.env_steps >= cfg.seed_steps:
             master_credit += cfg.master_owed(1, algo.replay.master.added - segments)
             times = int(master_credit)

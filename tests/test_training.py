@@ -497,3 +497,38 @@ def test_training_with_the_square_root_distance_flies_and_records_it(tmp_path, m
     for bad in ("log", "", None):
         with pytest.raises(ValueError, match="distance_input must be"):
             preset("cpu", "drq", distance_input=bad)
+
+
+@pytest.mark.parametrize("share,greedy", [(0.5, lambda k: k % 2 == 1), (0.0, lambda k: False)])
+def test_a_share_of_training_episodes_flies_as_the_tests_do(tmp_path, monkeypatch, share, greedy):
+    """`greedy_episodes=0.5`: every other training episode after the seed phase
+    flies with the greedy master and mean actions (the tests' acting), the
+    others explore; 0 (Algorithm 1) explores in every one. A share no one
+    would mean is refused."""
+    from navctl.common.algorithm.acting import Acting
+    from navctl.learner import serial
+
+    episodes: list[tuple[int, list[str]]] = []   # (training agent, the modes it acted in)
+    act, run = Acting.act, serial.run_episode
+
+    def recording_act(self, mode, epsilon=0.0):
+        if episodes and id(self) == episodes[-1][0]:   # not the evaluations' agents
+            episodes[-1][1].append(mode)
+        return act(self, mode, epsilon)
+
+    def recording_run(env, agent, *args, **kw):
+        episodes.append((id(agent), []))
+        return run(env, agent, *args, **kw)
+
+    monkeypatch.setattr(Acting, "act", recording_act)
+    monkeypatch.setattr(serial, "run_episode", recording_run)
+    train_serial(quick("htaradrq", greedy_episodes=share, total_steps=400), "open", tmp_path / "run", seed=0,
+                 log=quiet)
+    after = [(k, set(modes)) for k, (_, modes) in enumerate(episodes) if "random" not in modes]
+    assert len(after) >= 4
+    for k, modes in after:
+        assert modes == ({"eval"} if greedy(k) else {"explore"}), (k, modes)
+    assert checkpoint.config_of(tmp_path / "run").greedy_episodes == share
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="greedy_episodes must be"):
+            preset("cpu", "htaradrq", greedy_episodes=bad)

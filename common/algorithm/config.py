@@ -208,9 +208,19 @@ class TrainConfig:
     # the goal distance in the state as d / scale (the paper) or sqrt(d / scale), which resolves the
     # last metres where C's policies circle the goal (navctl.common.sim.observation.DISTANCE_INPUTS)
     distance_input: str = "linear"
+    # this share of training episodes is flown as the tests fly (greedy master, mean actions), as
+    # Ape-X's actors run with different epsilons down to near greedy: a mean action's orbit of the
+    # goal that sampled actions never fly reaches the replay, and the master learns what the
+    # sub-policies' means do (docs/results.md, "Why C's policies orbit the goal"); 0: Algorithm 1
+    greedy_episodes: float = 0.0
     eval_every: int = 5_000
     eval_episodes: int = 40
     checkpoint_every: int = 5_000
+
+    def greedy_episode(self, k: int) -> bool:
+        """Whether training episode k (from 0, per actor) flies greedy: spread
+        evenly, exactly `greedy_episodes` of them over any long stretch."""
+        return math.floor((k + 1) * self.greedy_episodes) > math.floor(k * self.greedy_episodes)
 
     def env_options(self) -> dict[str, Any]:
         """UAVNavEnv's keywords for an env whose observations this config's
@@ -240,6 +250,8 @@ class TrainConfig:
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2")
         check_distance_input(self.distance_input)
+        if not 0 <= self.greedy_episodes <= 1:   # NaN fails too
+            raise ValueError(f"greedy_episodes must be a share in [0, 1], got {self.greedy_episodes!r}")
         if self.net.encoder_dtype not in ENCODER_DTYPES:
             raise ValueError(f"net.encoder_dtype must be one of {', '.join(ENCODER_DTYPES)}, "
                              f"got {self.net.encoder_dtype!r}")

@@ -39,17 +39,20 @@ class Episode:
 
 def run_episode(env: UAVNavEnv, agent: Agent, sink: Sink, seed: int,
                 mode: Callable[[], tuple[Mode, float]],
-                after_step: Callable[[Decision], None] = lambda d: None) -> Episode:
+                after_step: Callable[[Decision], None] = lambda d: None, greedy: bool = False) -> Episode:
     """Fly one episode. `mode()` is asked before every step for the acting mode
-    and the master's epsilon (the seed phase ends mid-episode); `after_step`
-    runs after each transition reached the sink (the serial loop updates there)."""
+    and the master's epsilon (the seed phase ends mid-episode); `greedy` flies
+    its exploring steps as the tests do instead (greedy master, mean actions:
+    TrainConfig.greedy_episodes); `after_step` runs after each transition
+    reached the sink (the serial loop updates there)."""
     obs, _ = env.reset(seed=seed)
     agent.reset(obs)
     idx = sink.add_obs(to_u8(obs["depth"]), obs["state"], None)
     seg_start, seg_choice, seg_reward, seg_steps = idx, 0, 0.0, 0
     ret, steps, done, info = 0.0, 0, False, {}
     while not done:
-        d = agent.act(*mode())
+        acting, epsilon = mode()
+        d = agent.act(*(("eval", 0.0) if greedy and acting == "explore" else (acting, epsilon)))
         if d.new_segment:  # the master chose: the previous segment is a master transition
             if seg_steps:
                 sink.add_master(seg_start, seg_choice, seg_reward, idx, False, False, seg_steps)
