@@ -24,11 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
+from navctl.common import runfolder
 from navctl.common.algorithm import checkpoint
 from navctl.common.algorithm.agent import Agent
 from navctl.common.algorithm.config import preset
 from navctl.common.sim.bench import machine_info
-from navctl.common.sim.observation import STATE_SIZE, Normalisation
+from navctl.common.sim.observation import STATE_SIZE
 from navctl.common.wire import protocol as P
 from navctl.common.wire.bus import free_tcp_endpoint, open_session
 from navctl.deploy import mavlink as M
@@ -50,7 +51,7 @@ def _policy(folder: Path, name: str) -> tuple[Path, Path]:
     cfg = preset(name, "htaradrq")
     run = folder / name
     checkpoint.save(run, 1, Agent.fresh(cfg).modules(), {}, {}, cfg,
-                    observation=Normalisation.of("A", cfg.height, cfg.width, cfg.net.frames))
+                    observation=runfolder.normalisation_of("A", cfg))
     export(run, folder / f"{name}.onnx")
     return run, folder / f"{name}.onnx"
 

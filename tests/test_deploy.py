@@ -50,7 +50,9 @@ def fresh_checkpoint(tmp_path_factory) -> Path:
 
 
 def _norm(cfg, env: str = "A") -> Normalisation:
-    return Normalisation.of(env, cfg.height, cfg.width, cfg.net.frames)
+    from navctl.common import runfolder
+
+    return runfolder.normalisation_of(env, cfg)
 
 
 @pytest.fixture()

@@ -31,7 +31,7 @@ class Agent(Acting):
         super().__init__(cfg.net.frames, cfg.height, cfg.width, cfg.algo.hierarchical, cfg.n_sub_policies,
                          cfg.sub_steps, seed, cfg.master_keep_margin)
         self.cfg, self.subs, self.master, self.device = cfg, subs, master, device
-        self._probe_rng: torch.Generator | None = None   # Agent.entropy's samples
+        self._probe_rng = torch.Generator(device=device).manual_seed(0)   # Agent.entropy's samples
 
     @staticmethod
     def fresh(cfg: TrainConfig, seed: int = 0, device: torch.device | str = "cpu") -> "Agent":
@@ -99,8 +99,6 @@ class Agent(Acting):
         a generator of its own, so measuring leaves the actions flown (sampled
         ones too) as they are."""
         frames, state = self._tensors()
-        if self._probe_rng is None:
-            self._probe_rng = torch.Generator(device=self.device).manual_seed(0)
         with torch.no_grad():
             feats, _ = self.subs[k].critic.features(frames, state)
             _, log_pi = self.subs[k].actor.sample(feats.expand(samples, -1), self._probe_rng)

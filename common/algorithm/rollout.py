@@ -52,7 +52,9 @@ def run_episode(env: UAVNavEnv, agent: Agent, sink: Sink, seed: int,
     ret, steps, done, info = 0.0, 0, False, {}
     while not done:
         acting, epsilon = mode()
-        d = agent.act(*(("eval", 0.0) if greedy and acting == "explore" else (acting, epsilon)))
+        if greedy and acting == "explore":
+            acting, epsilon = "eval", 0.0
+        d = agent.act(acting, epsilon)
         if d.new_segment:  # the master chose: the previous segment is a master transition
             if seg_steps:
                 sink.add_master(seg_start, seg_choice, seg_reward, idx, False, False, seg_steps)
