@@ -150,6 +150,9 @@ def test_an_installed_package_finds_its_models_without_a_path(tmp_path):
                               cwd=tmp_path, env=env, timeout=300)
 
     listed = json.loads(navctl("models", "--json").stdout)
+    table = navctl("models").stdout.splitlines()   # the long variant names keep their own column
+    assert len(table) == len(listed["models"]) + 1 and \
+        all(line.split()[1] == m["algo"] for line, m in zip(table[1:], listed["models"])), table
     assert {m["name"] for m in listed["models"]} >= {"htaradrq-A-cpu", "htaradrq-B-cpu", "htaradrq-C-cpu"}
     assert all(m["path"].startswith(str(site)) for m in listed["models"]), listed
     b = next(m for m in listed["models"] if m["name"] == "htaradrq-B-cpu")
