@@ -183,6 +183,6 @@ def test_a_scene_flies_its_best_shipped_model_and_one_without_flies_scene_as(tmp
     monkeypatch.setenv(ENV_VAR, str(tmp_path))
     assert for_scene("B") == tmp_path / "htaradrq-fast-x-B-cpu"
     assert for_scene("open") == tmp_path / "htaradrq-A-cpu"   # the broken record is passed over
-    own_c = [m for m in SHIPPED if json.loads((MODELS / m / "EVAL.json").read_text())["env"] == "C"]
-    best_c = max(own_c, key=lambda m: json.loads((MODELS / m / "EVAL.json").read_text())["success_rate"])
+    records = {m: json.loads((MODELS / m / "EVAL.json").read_text()) for m in SHIPPED}
+    best_c = max((m for m in SHIPPED if records[m]["env"] == "C"), key=lambda m: records[m]["success_rate"])
     assert for_scene("C") == MODELS / best_c                  # the package's own, where the folder has none
