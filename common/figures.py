@@ -176,8 +176,10 @@ def flights_figure(top: np.ndarray, metres_per_px: float, flights: list, out: Pa
         for a, b, sub in zip(f.starts, ends, f.sub_policies):
             ax.plot(cols[a:b + 1], rows[a:b + 1], color=colours[(sub or 0) % 10], linewidth=1.3)
             counts[sub] = counts.get(sub, 0) + 1
-        marker = {"crash": ("x", "black", 60), "arrival": ("o", "white", 25)}.get(f.outcome, ("s", "grey", 25))
-        ax.scatter(cols[-1], rows[-1], marker=marker[0], c=marker[1], s=marker[2], edgecolors="black", zorder=3)
+        # an x is all edge: matplotlib warns when it is given an edge colour too
+        shape, colour, size, edge = {"crash": ("x", "black", 60, None),
+                                     "arrival": ("o", "white", 25, "black")}.get(f.outcome, ("s", "grey", 25, "black"))
+        ax.scatter(cols[-1], rows[-1], marker=shape, c=colour, s=size, edgecolors=edge, zorder=3)
     total = sum(counts.values()) or 1
     for sub in sorted(counts, key=lambda k: -1 if k is None else k):
         ax.plot([], [], color=colours[(sub or 0) % 10], linewidth=3,

@@ -101,6 +101,25 @@ def test_eval_shows_how_the_master_shares_the_flying_and_can_be_overruled(tmp_pa
     assert bad.returncode == 2 and "sub-policies 0-2" in bad.stderr
 
 
+def test_flight_map_marks_crashes_arrivals_and_timeouts_without_warnings(tmp_path):
+    """The `--map` figure: each ending drawn (a crash's x, an arrival's dot, a
+    timeout's square), and nothing printed on the user's terminal beside it."""
+    import warnings
+
+    import numpy as np
+
+    from navctl.common.evaluation import Flight
+    from navctl.common.figures import flights_figure
+
+    path = np.array([[0.0, 0.0], [1.0, 0.5], [2.0, 1.5]])
+    flights = [Flight(path + k, [0, 1], [k % 3, (k + 1) % 3], outcome)
+               for k, outcome in enumerate(("crash", "arrival", "timeout"))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        flights_figure(np.full((64, 64, 3), 200, np.uint8), 0.25, flights, tmp_path / "map.png", "three endings")
+    assert (tmp_path / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_eval_measures_what_a_soft_target_pays_and_flies_sampled_actions():
     """`--entropy`: the flying sub-policy's entropy per step and alpha times
     it, per step and over the 1 / (1 - gamma) horizon, beside the same
