@@ -14,7 +14,7 @@ from gymnasium.utils.env_checker import check_env
 
 from navctl.common.sim.env import UAVNavEnv
 from navctl.common.sim.scenes import SCENES, Box, Cylinder, build_scene, scene_list, sensor_of, wall
-from navctl.common.sim.world import Camera, World, zbuffer_to_depth
+from navctl.common.sim.world import Camera, World, path_distances, zbuffer_to_depth
 
 IDS = ["navctl/ObstacleCourse-v0", "navctl/Corridor-v0", "navctl/PowerPlant-v0"]
 SUBSTEP = 0.125  # m between collision samples at the default speed, dt and substeps
@@ -417,3 +417,46 @@ def test_scenes_of_different_depth_ranges_cannot_train_one_policy():
     assert Normalisation.of("A,B", 36, 64, 4).max_range == 10.0
     with pytest.raises(ValueError, match="different ranges: A 10 m, A-hard 6 m"):
         scene_list("A,A-hard")
+
+
+def test_free_path_lengths_go_round_walls_and_stay_near_the_straight_line():
+    """`path_distances`: within 3 % of the straight line in the open (the
+    knight's moves), the way round a wall where one stands between, inf
+    where no free path leads, and a goal that is not free is refused."""
+    free = np.ones((41, 41), bool)
+    d = path_distances(free, (20, 20), 0.25)
+    jj, ii = np.mgrid[0:41, 0:41]
+    straight = 0.25 * np.hypot(jj - 20, ii - 20)
+    assert d[20, 20] == 0 and np.all(d >= straight - 1e-9) and np.all(d <= 1.03 * straight + 1e-9)
+    free[10, :35] = False        # a wall across the grid, open at the right
+    free[30:, 30] = False        # and a pocket sealed off below it
+    free[30, 30:] = False
+    d = path_distances(free, (0, 0), 0.25)
+    assert d[20, 0] > 0.25 * 2 * math.hypot(35, 10)   # round the wall's end at column 35, there and back
+    assert np.isinf(d[35, 35]) and np.isinf(d[10, 0])
+    with pytest.raises(ValueError, match="not free"):
+        path_distances(free, (10, 0), 0.25)
+
+
+def test_progress_along_the_free_path_rewards_the_way_round_a_wall(make_env):
+    """`progress="path"`: Eq. 7's d_pre - d_cur measured along the shortest
+    free path. With a wall between start and goal, flying along the wall
+    towards its end earns progress where the straight line's distance grows;
+    in the open the two agree; a step never earns more than it flew."""
+    scene = custom_scene(wall(5, -6, 5, 6, 3.0, 0.2))
+    straight, path = make_env(scene), make_env(scene, progress="path")
+    totals = []
+    for env in (straight, path):
+        env.reset(seed=0, options={"start": (0, 0), "yaw": math.pi / 2, "goal": (10, 0)})
+        rewards = [env.step(np.array([0.0], np.float32))[1] for _ in range(6)]   # along the wall, to +y
+        assert all(abs(r) <= env.cfg.speed * env.cfg.dt + 1e-9 for r in rewards)
+        totals.append(sum(rewards))
+    assert totals[0] == pytest.approx(10 - math.hypot(10, 3), abs=0.01)   # the straight line: farther away
+    assert totals[1] > 1.5                                                 # the path: 3 m nearer its end
+    for env in (straight, path):   # in the open, nothing between
+        env.reset(seed=0, options={"start": (-15, -15), "yaw": 0.3, "goal": (-5, -12)})
+    for _ in range(5):
+        (_, a, *_), (_, b, *_) = (env.step(np.array([0.1], np.float32)) for env in (straight, path))
+        assert b == pytest.approx(a, abs=0.06)
+    with pytest.raises(ValueError, match="progress must be one of straight, path, got 'maze'"):
+        make_env(scene, progress="maze")

@@ -532,3 +532,19 @@ def test_a_share_of_training_episodes_flies_as_the_tests_do(tmp_path, monkeypatc
     for bad in (-0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match="greedy_episodes must be"):
             preset("cpu", "htaradrq", greedy_episodes=bad)
+
+
+def test_the_progress_reward_is_a_training_choice_the_envs_receive(tmp_path):
+    """`--set progress_reward=path` reaches the training and evaluation envs
+    the config builds (`env_options`), is kept with the run, and a value no
+    one would mean is refused before anything starts."""
+    from navctl.common.sim.env import UAVNavEnv
+
+    cfg = quick("htaradrq", progress_reward="path", total_steps=300)
+    env = UAVNavEnv("open", **cfg.env_options())
+    assert env.cfg.progress == "path" and UAVNavEnv("open", **quick("drq").env_options()).cfg.progress == "straight"
+    env.close()
+    train_serial(cfg, "open", tmp_path / "run", seed=0, log=quiet)
+    assert checkpoint.config_of(tmp_path / "run").progress_reward == "path"
+    with pytest.raises(ValueError, match="progress_reward must be one of straight, path"):
+        preset("cpu", "htaradrq", progress_reward="geodesic")

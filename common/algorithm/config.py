@@ -14,6 +14,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, get_type_hints
 
+from navctl.common.sim.envconfig import PROGRESS
 from navctl.common.sim.observation import check_distance_input
 from navctl.common.sim.scenes import MAX_LAYOUTS
 
@@ -213,6 +214,10 @@ class TrainConfig:
     # goal that sampled actions never fly reaches the replay, and the master learns what the
     # sub-policies' means do (docs/results.md, "Why C's policies orbit the goal"); 0: Algorithm 1
     greedy_episodes: float = 0.0
+    # Eq. 7's progress along the straight line (the paper) or the shortest free path (EnvConfig.progress):
+    # B's policies crash where the way to the goal first leads away from it (docs/results.md,
+    # "Beyond the paper: unseen layouts"), and the straight line rewards flying into the wall between
+    progress_reward: str = "straight"
     eval_every: int = 5_000
     eval_episodes: int = 40
     checkpoint_every: int = 5_000
@@ -224,8 +229,10 @@ class TrainConfig:
 
     def env_options(self) -> dict[str, Any]:
         """UAVNavEnv's keywords for an env whose observations this config's
-        policy reads: its image size and how the goal distance enters the state."""
-        return {"height": self.height, "width": self.width, "distance_input": self.distance_input}
+        policy reads: its image size, how the goal distance enters the state
+        and what the reward's progress measures."""
+        return {"height": self.height, "width": self.width, "distance_input": self.distance_input,
+                "progress": self.progress_reward}
 
     def validate(self) -> None:
         """ValueError naming the first field that is of the wrong type or out
@@ -250,6 +257,8 @@ class TrainConfig:
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2")
         check_distance_input(self.distance_input)
+        if self.progress_reward not in PROGRESS:
+            raise ValueError(f"progress_reward must be one of {', '.join(PROGRESS)}, got {self.progress_reward!r}")
         if not 0 <= self.greedy_episodes <= 1:   # NaN fails too
             raise ValueError(f"greedy_episodes must be a share in [0, 1], got {self.greedy_episodes!r}")
         if self.net.encoder_dtype not in ENCODER_DTYPES:

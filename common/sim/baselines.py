@@ -79,13 +79,7 @@ class PlannerPolicy:
         env = self.env
         free, xs, ys = env.free_mask, env.grid_x, env.grid_y
 
-        def cell(pt: tuple[float, float]) -> tuple[int, int]:
-            cells = env.free_cells
-            d = (xs[cells[:, 1]] - pt[0]) ** 2 + (ys[cells[:, 0]] - pt[1]) ** 2
-            j, i = cells[int(np.argmin(d))]
-            return int(j), int(i)
-
-        src, dst = cell(start), cell(goal)
+        src, dst = env.nearest_free_cell(start), env.nearest_free_cell(goal)
         dist, parent = {src: 0.0}, {src: src}
         heap = [(0.0, src)]
         steps = [(dj, di, math.hypot(dj, di)) for dj in (-1, 0, 1) for di in (-1, 0, 1) if dj or di]

@@ -19,7 +19,8 @@ first-order lag; forward speed 1 m/s; fixed altitude. Out-of-range actions are
 clipped; NaN/inf or a wrong shape raise ValueError.
 
 Reward: Eq. 7 exactly: -1 on a crash, -1 on timeout, +1 on arrival within the
-arrival radius, else d_pre - d_cur in metres. Crash and arrival terminate;
+arrival radius, else d_pre - d_cur in metres (the straight-line distance; with
+``progress="path"`` the shortest free path's, a training signal from the map). Crash and arrival terminate;
 timeout truncates. ``info["outcome"]`` says which ("crash", "arrival",
 "timeout" or "running") beside position, yaw, distance and step; a crash adds
 ``obstacle_bearing``, the bearing (rad, + left) of the obstacle it touched.
@@ -44,7 +45,7 @@ from gymnasium import spaces
 from navctl.common.sim.envconfig import EnvConfig
 from navctl.common.sim.observation import STATE_HIGH, STATE_LOW, state_vector
 from navctl.common.sim.scenes import MAX_LAYOUTS, Scene, build_scene, sensor_of
-from navctl.common.sim.world import Camera, World
+from navctl.common.sim.world import Camera, World, path_distances
 
 OUTCOMES = ("running", "crash", "arrival", "timeout")
 
@@ -132,6 +133,8 @@ class UAVNavEnv(gym.Env):
         if "yaw" in options:
             self.yaw = float(options["yaw"])
         self.goal = self._sample_goal() if goal is None else (float(goal[0]), float(goal[1]))
+        self._to_goal = (path_distances(self.free_mask, self.nearest_free_cell(self.goal), self.cfg.grid_resolution)
+                         if self.cfg.progress == "path" else None)
         self.omega = 0.0
         self.steps = 0
         self.start = (self.x, self.y)
@@ -146,7 +149,7 @@ class UAVNavEnv(gym.Env):
         cfg = self.cfg
         h = cfg.dt / cfg.substeps
         omega_c = a * self._rate_max
-        d_pre = self._distance()
+        d_pre = self._progress_distance()
         outcome = "running"
         for _ in range(cfg.substeps):
             self.x, self.y, self.yaw, self.omega = fly(self.x, self.y, self.yaw, self.omega, omega_c, cfg.speed,
@@ -161,7 +164,8 @@ class UAVNavEnv(gym.Env):
         self.steps += 1
         if outcome == "running" and self.steps >= self.max_steps:
             outcome = "timeout"
-        reward = {"crash": -1.0, "timeout": -1.0, "arrival": 1.0}.get(outcome, d_pre - self._distance())
+        progress = min(cfg.speed * cfg.dt, max(-cfg.speed * cfg.dt, d_pre - self._progress_distance()))
+        reward = {"crash": -1.0, "timeout": -1.0, "arrival": 1.0}.get(outcome, progress)
         terminated = outcome in ("crash", "arrival")
         truncated = outcome == "timeout"
         self._episode_open = not (terminated or truncated)
@@ -229,6 +233,25 @@ class UAVNavEnv(gym.Env):
 
     def _distance(self) -> float:
         return math.hypot(self.goal[0] - self.x, self.goal[1] - self.y)
+
+    def nearest_free_cell(self, pt: tuple[float, float]) -> tuple[int, int]:
+        """The free cell (row, column) nearest a point."""
+        cells = self.free_cells
+        d = (self.grid_x[cells[:, 1]] - pt[0]) ** 2 + (self.grid_y[cells[:, 0]] - pt[1]) ** 2
+        j, i = cells[int(np.argmin(d))]
+        return int(j), int(i)
+
+    def _progress_distance(self) -> float:
+        """The distance whose decrease Eq. 7 rewards (EnvConfig.progress): the
+        straight line, or the free path from the nearest free cell plus the
+        step to it (free cells keep `passage_radius` from obstacles, so near
+        a wall the nearest is on the vehicle's side of it). A step's progress
+        is clipped to the distance flown: the grid's steps of 0.25 m are not
+        the vehicle's."""
+        if self._to_goal is None:
+            return self._distance()
+        j, i = self.nearest_free_cell((self.x, self.y))
+        return float(self._to_goal[j, i]) + math.hypot(self.grid_x[i] - self.x, self.grid_y[j] - self.y)
 
     def bearing(self) -> float:
         """beta: signed angle (rad) from the heading to the goal, + = goal on the left."""

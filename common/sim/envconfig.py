@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 from navctl.common.sim.observation import check_distance_input
 
+PROGRESS = ("straight", "path")   # EnvConfig.progress
+
 
 @dataclass(frozen=True)
 class EnvConfig:
@@ -36,6 +38,10 @@ class EnvConfig:
     depth_dropout: float = 0.0      # probability a pixel reads 0 (no return)
     # how the goal distance enters the state (navctl.common.sim.observation.DISTANCE_INPUTS)
     distance_input: str = "linear"
+    # what Eq. 7's progress d_pre - d_cur measures: the straight line to the goal (the paper), or
+    # the shortest free path to it ("path"), which rewards the way round a wall rather than into it
+    # (a training signal from the simulator's map; the policy never sees it)
+    progress: str = "straight"
 
     @property
     def max_step_reward(self) -> float:
@@ -56,4 +62,6 @@ class EnvConfig:
         if not 0 <= self.depth_dropout < 1 or self.depth_noise < 0:
             raise ValueError("depth_dropout must lie in [0, 1) and depth_noise be >= 0")
         check_distance_input(self.distance_input)
+        if self.progress not in PROGRESS:
+            raise ValueError(f"progress must be one of {', '.join(PROGRESS)}, got {self.progress!r}")
 

@@ -284,6 +284,55 @@ def zbuffer_to_depth(zbuf: np.ndarray, near: float, far: float) -> np.ndarray:
     return far * near / (far - (far - near) * zbuf)
 
 
+# the moves of a free-grid path: the 8 neighbours and the 8 knight's moves, so
+# that a path's length is within 3 % of the straight line in every direction
+# (8 neighbours alone: 8 %, which would bias a progress reward towards them)
+_MOVES = tuple((dj, di) for dj in range(-2, 3) for di in range(-2, 3)
+               if tuple(sorted((abs(dj), abs(di)))) in ((0, 1), (1, 1), (1, 2)))
+
+
+def _crossed(dj: int, di: int) -> tuple[tuple[int, int], ...]:
+    """The cells a move passes beside its ends: a diagonal's two neighbours,
+    the two cells in the middle of a knight's move."""
+    if abs(dj) == 2:
+        return (dj // 2, 0), (dj // 2, di)
+    if abs(di) == 2:
+        return (0, di // 2), (dj, di // 2)
+    return ((dj, 0), (0, di)) if dj and di else ()
+
+
+def path_distances(free: np.ndarray, goal: tuple[int, int], resolution: float) -> np.ndarray:
+    """Length (m) of the shortest path through the `free` cells from every
+    cell to `goal` (row, column); inf where none. A move passes free cells
+    only (`_crossed`). Relaxed to the exact shortest lengths: Bellman-Ford
+    on the whole grid at once, as many sweeps as the longest path has moves
+    (B: about 0.1 s)."""
+    if not free[goal]:
+        raise ValueError(f"goal cell {goal} is not free")
+    ny, nx = free.shape
+    padded = np.pad(free, 2)
+
+    def shifted(a: np.ndarray, dj: int, di: int) -> np.ndarray:   # a[j + dj, i + di] (a padded by 2)
+        return a[2 + dj:2 + dj + ny, 2 + di:2 + di + nx]
+
+    moves = []
+    for dj, di in _MOVES:
+        ok = free & shifted(padded, dj, di)
+        for cj, ci in _crossed(dj, di):
+            ok &= shifted(padded, cj, ci)
+        moves.append((dj, di, ok, resolution * math.hypot(dj, di)))
+    dist = np.full((ny + 4, nx + 4), np.inf)
+    dist[2 + goal[0], 2 + goal[1]] = 0.0
+    while True:
+        inner = dist[2:-2, 2:-2]
+        new = inner.copy()
+        for dj, di, ok, w in moves:   # through the neighbour at (j + dj, i + di)
+            np.minimum(new, np.where(ok, shifted(dist, dj, di) + w, np.inf), out=new)
+        if np.array_equal(new, inner):
+            return new
+        dist[2:-2, 2:-2] = new
+
+
 def _largest_component(free: np.ndarray) -> np.ndarray:
     labels = np.zeros(free.shape, dtype=np.int32)
     best, best_size, label = 0, 0, 0
