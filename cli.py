@@ -91,6 +91,7 @@ def train(algo: str = AlgoOpt,
                + (f", layouts 0-{cfg.layouts - 1}" if cfg.layouts > 1 else "")
                + (f", goal distance as {cfg.distance_input}(d / scale)" if cfg.distance_input != "linear" else "")
                + (f", {cfg.greedy_episodes:.0%} of episodes flown greedy" if cfg.greedy_episodes else "")
+               + (", progress rewarded along the free path" if cfg.progress_reward == "path" else "")
                + f") for {cfg.total_steps} steps -> {out}"
                + ("" if serial else f" with {actors} actor process(es)"))
     torch_threads("serial" if serial else "learner", 0 if serial else busy_beside_learner(actors, len(set(envs))), threads)

@@ -14,7 +14,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, get_type_hints
 
-from navctl.common.sim.envconfig import PROGRESS
+from navctl.common.sim.envconfig import check_progress
 from navctl.common.sim.observation import check_distance_input
 from navctl.common.sim.scenes import MAX_LAYOUTS
 
@@ -257,8 +257,7 @@ class TrainConfig:
         if self.batch_size < 2:
             raise ValueError("batch_size must be >= 2")
         check_distance_input(self.distance_input)
-        if self.progress_reward not in PROGRESS:
-            raise ValueError(f"progress_reward must be one of {', '.join(PROGRESS)}, got {self.progress_reward!r}")
+        check_progress(self.progress_reward, "progress_reward")
         if not 0 <= self.greedy_episodes <= 1:   # NaN fails too
             raise ValueError(f"greedy_episodes must be a share in [0, 1], got {self.greedy_episodes!r}")
         if self.net.encoder_dtype not in ENCODER_DTYPES:

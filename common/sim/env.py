@@ -20,8 +20,8 @@ clipped; NaN/inf or a wrong shape raise ValueError.
 
 Reward: Eq. 7 exactly: -1 on a crash, -1 on timeout, +1 on arrival within the
 arrival radius, else d_pre - d_cur in metres (the straight-line distance; with
-``progress="path"`` the shortest free path's, a training signal from the map). Crash and arrival terminate;
-timeout truncates. ``info["outcome"]`` says which ("crash", "arrival",
+``progress="path"`` the shortest free path's, a training signal from the
+map). Crash and arrival terminate; timeout truncates. ``info["outcome"]`` says which ("crash", "arrival",
 "timeout" or "running") beside position, yaw, distance and step; a crash adds
 ``obstacle_bearing``, the bearing (rad, + left) of the obstacle it touched.
 

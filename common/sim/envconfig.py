@@ -10,6 +10,12 @@ from navctl.common.sim.observation import check_distance_input
 PROGRESS = ("straight", "path")   # EnvConfig.progress
 
 
+def check_progress(value: object, name: str = "progress") -> None:
+    """ValueError unless `value` names one of the PROGRESS measures."""
+    if value not in PROGRESS:
+        raise ValueError(f"{name} must be one of {', '.join(PROGRESS)}, got {value!r}")
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Everything about the vehicle, sensor and episode that is not the scene."""
@@ -62,6 +68,5 @@ class EnvConfig:
         if not 0 <= self.depth_dropout < 1 or self.depth_noise < 0:
             raise ValueError("depth_dropout must lie in [0, 1) and depth_noise be >= 0")
         check_distance_input(self.distance_input)
-        if self.progress not in PROGRESS:
-            raise ValueError(f"progress must be one of {', '.join(PROGRESS)}, got {self.progress!r}")
+        check_progress(self.progress)
 
