@@ -281,16 +281,22 @@ def experiment_ship(name: str = typer.Option(..., "--run", help="a single-scene 
                     out: Path = typer.Option(..., "--out", "-o", help="the model folder, e.g. models/htaradrq-B-cpu"),
                     root: Optional[Path] = ExpRootOpt,
                     candidates: int = typer.Option(5, min=1, help="newest checkpoints to choose from"),
-                    episodes: int = typer.Option(100, min=1, help="validation and test episodes")) -> None:
+                    episodes: int = typer.Option(100, min=1, help="validation and test episodes (of layout 0)"),
+                    layout_episodes: int = typer.Option(10, min=1, max=1000, help="a run trained on many layouts: "
+                                                        "episodes per unseen layout it is chosen and tested on")
+                    ) -> None:
     """Pick a run's best recent checkpoint on validation episodes (never the
     test's), export it policy-only, test it and write EVAL.json beside it
-    (with the run's algorithm, variant and how it was trained)."""
+    (with the run's algorithm, variant and how it was trained). A run trained
+    on many layouts is chosen on layouts 2000-2014 and tested on 1000-1019
+    too, none of which it flew."""
     from navctl.common.algorithm.checkpoint import CheckpointError
     from navctl.experiment import find_run, ship
 
     spec = find_run(name)
     try:
-        ship(root or Path("runs") / (spec.protocol if spec else "paper"), name, out, candidates, episodes, typer.echo)
+        ship(root or Path("runs") / (spec.protocol if spec else "paper"), name, out, candidates, episodes,
+             layout_episodes, typer.echo)
     except (ValueError, CheckpointError) as e:
         fail(str(e))
 

@@ -350,6 +350,11 @@ def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, job
 # shipping a policy: model selection on episodes of its own
 
 VALIDATION_SEED = 5_000_000  # apart from the test (seeds 0..), evaluations (10,000,000..) and training (random)
+# A run trained on many layouts (`layouts=N`, layouts 0..N-1) is chosen on
+# layouts of its scene it never flew and tested on others again, each layout
+# `layout_episodes` times: first layout and count.
+VALIDATION_LAYOUTS = (2000, 15)
+TEST_LAYOUTS = (1000, 20)
 
 
 def _shipped_from(folder: Path, name: str) -> tuple[dict, str]:
@@ -380,12 +385,15 @@ def _shipped_from(folder: Path, name: str) -> tuple[dict, str]:
                       "--steps", str(cfg.total_steps)]))
 
 
-def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = TEST_EPISODES, log=print) -> dict:
+def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = TEST_EPISODES,
+         layout_episodes: int = 10, log=print) -> dict:
     """The policy of run `name` (a protocol's, or any run folder under
     `root`) that goes into models/: the best of its newest `candidates`
     checkpoints on `episodes` validation episodes (so the choice never sees
     the test), exported policy-only to `out`, then tested on the protocol's
-    test episodes (seed 0) with the figure in `out/EVAL.json`."""
+    test episodes (seed 0) with the figure in `out/EVAL.json`. A run trained
+    on many layouts is chosen on VALIDATION_LAYOUTS instead, what it was
+    trained for, and tested on TEST_LAYOUTS too (`unseen_layouts`)."""
     from navctl.common.algorithm import checkpoint
     from navctl.common.algorithm.agent import AgentPolicy
     from navctl.common.evaluation import run_episodes
@@ -395,30 +403,54 @@ def ship(root: Path, name: str, out: Path, candidates: int = 5, episodes: int = 
     cks = runfolder.checkpoints(root / name)[-candidates:]
     if not cks:
         raise ValueError(f"{root / name} has no checkpoints")
+    cfg = checkpoint.config_of(cks[-1])
+    unseen = cfg.layouts > 1
+    if unseen and cfg.layouts > min(VALIDATION_LAYOUTS[0], TEST_LAYOUTS[0]):
+        raise ValueError(f"{name} trained on layouts 0-{cfg.layouts - 1}, which hold the layouts it would be "
+                         f"chosen and tested on ({VALIDATION_LAYOUTS[0]}.., {TEST_LAYOUTS[0]}..)")
     if out.exists() and any(out.iterdir()):
         if not (out / "EVAL.json").is_file():
             raise ValueError(f"{out} holds something other than a shipped model: choose another --out")
         shutil.rmtree(out / runfolder.CHECKPOINTS, ignore_errors=True)  # replacing a shipped model
-    cfg = checkpoint.config_of(cks[-1])
-    env = UAVNavEnv(run["env"], **cfg.env_options())
 
-    def fly(ck: Path, seed: int):
-        return run_episodes(env, AgentPolicy(checkpoint.load_agent(ck, seed=seed)), episodes, seed)
+    envs: list[UAVNavEnv] = []
 
+    def on(first: int = 0, n: int = 1) -> UAVNavEnv:
+        envs.append(UAVNavEnv(run["env"], layout_seed=first, layouts=n, **cfg.env_options()))
+        return envs[-1]
+
+    def fly(ck: Path, env: UAVNavEnv, n: int, seed: int):
+        return run_episodes(env, AgentPolicy(checkpoint.load_agent(ck, seed=seed)), n, seed)
+
+    env = on()
+    chooser, n_choose = (on(*VALIDATION_LAYOUTS), VALIDATION_LAYOUTS[1] * layout_episodes) if unseen \
+        else (env, episodes)
     validation = {}
     for ck in cks:
-        r = fly(ck, VALIDATION_SEED)
+        r = fly(ck, chooser, n_choose, VALIDATION_SEED)
         validation[ck.name] = r.success_rate
-        log(f"{name} {ck.name}: {r.success_rate:.0%} on {episodes} validation episodes")
+        log(f"{name} {ck.name}: {r.success_rate:.0%} on {n_choose} validation episodes"
+            + (f" (layouts {VALIDATION_LAYOUTS[0]}-{sum(VALIDATION_LAYOUTS) - 1})" if unseen else ""))
     best = max(cks, key=lambda ck: (validation[ck.name], ck.name))  # ties: the newer
     shipped = checkpoint.save_policy(best, out)
-    test = fly(out, 0)
-    env.close()
+    test = fly(out, env, episodes, 0)
     steps = int(checkpoint.read_state(best)["step"])
     doc = {**run, "layout_seed": 0, **test.to_dict(), "trained": f"{how}, {steps:,} env steps",
-           "selected": {"from": str(best), "validation_seed": VALIDATION_SEED, "validation_success": validation},
+           "selected": {"from": str(best), "validation_seed": VALIDATION_SEED, "validation_success": validation,
+                        **({"validation_layouts": list(VALIDATION_LAYOUTS)} if unseen else {})},
            "command": f"navctl eval --checkpoint {out} --env {run['env']} --episodes {episodes} --seed 0"}
     doc.pop("outcomes", None)
+    if unseen:
+        first, n = TEST_LAYOUTS
+        far = fly(out, on(first, n), n * layout_episodes, 0).to_dict()
+        far.pop("outcomes", None)
+        doc["unseen_layouts"] = {"layout_seed": first, "layouts": n, **far,
+                                 "command": f"navctl eval --checkpoint {out} --env {run['env']} --layout-seed {first} "
+                                            f"--layouts {n} --episodes {n * layout_episodes} --seed 0"}
+        log(f"{name}: {far['success_rate']:.0%} on {n * layout_episodes} episodes of the unseen layouts "
+            f"{first}-{first + n - 1}")
+    for e in envs:
+        e.close()
     write_atomic(out / "EVAL.json", json.dumps(doc, indent=2) + "\n")
     log(f"{name}: shipped {best.name} as {shipped}: {test.success_rate:.0%} on the {episodes} test episodes")
     return doc

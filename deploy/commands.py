@@ -417,13 +417,16 @@ def models_cmd(as_json: bool = JsonOpt) -> None:
 
     def summary() -> None:
         w = max([len("model")] + [len(r["name"]) for r in rows]) + 2   # a variant's name is long
-        typer.echo(f"{'model':<{w}}{'algo':<10}{'scene':<7}{'episodes':>9}{'success':>9}{'collision':>10}  folder")
+        typer.echo(f"{'model':<{w}}{'algo':<10}{'scene':<7}{'episodes':>9}{'success':>9}{'collision':>10}"
+                   f"{'unseen layouts':>16}  folder")
         for r in rows:
             if "error" in r:
                 typer.echo(f"{r['name']:<{w}}{r['error']}")
                 continue
+            far = r.get("unseen_layouts")
+            unseen = f"{far['success_rate']:.0%}" if far else "-"
             typer.echo(f"{r['name']:<{w}}{r['algo']:<10}{r['env']:<7}{r['episodes']:>9}{r['success_rate']:>9.0%}"
-                       f"{r['collision_rate']:>10.0%}  {r['path']}")
+                       f"{r['collision_rate']:>10.0%}{unseen:>16}  {r['path']}")
         if not rows:
             typer.echo(f"no models in {', '.join(map(str, folders()))}")
 

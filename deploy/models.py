@@ -39,6 +39,9 @@ def shipped() -> list[dict[str, Any]]:
                 doc = json.loads((folder / "EVAL.json").read_text())
                 row.update({k: doc.get(k) for k in ("algo", "env", "episodes", "success_rate", "collision_rate",
                                                    "timeout_rate", "trained", "command")})
+                if far := doc.get("unseen_layouts"):   # trained on many layouts: its test on others
+                    row["unseen_layouts"] = {k: far.get(k) for k in ("layout_seed", "layouts", "episodes",
+                                                                     "success_rate", "command")}
             except (OSError, ValueError) as e:
                 row["error"] = f"no readable EVAL.json: {e}"
             rows.append(row)

@@ -27,6 +27,17 @@ def quick(algo="htaradrq", **kw):
     return preset("cpu", algo, **{**base, **kw})
 
 
+# `navctl train --set`s of a run small enough for a test
+TINY_SETS = ["--set", "height=16", "--set", "width=24", "--set", "batch_size=8", "--set", "seed_steps=60",
+             "--set", "eval_every=100", "--set", "eval_episodes=2", "--set", "checkpoint_every=100",
+             "--set", "net.filters=8", "--set", "net.lstm_hidden=16", "--set", "net.hidden=32",
+             "--set", "net.strides=[2,1,1,1]"]
+
+
+def navctl(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([NAVCTL, *args], capture_output=True, text=True, timeout=600)
+
+
 def quiet(_: str) -> None:
     pass
 
@@ -177,13 +188,7 @@ def test_a_checkpoint_whose_config_does_not_fit_is_refused_by_name(tmp_path, dam
 
 def test_train_and_eval_from_the_command_line(tmp_path):
     run = tmp_path / "cli"
-    sets = ["--set", "height=16", "--set", "width=24", "--set", "batch_size=8", "--set", "seed_steps=60",
-            "--set", "eval_every=100", "--set", "eval_episodes=2", "--set", "checkpoint_every=100",
-            "--set", "net.filters=8", "--set", "net.lstm_hidden=16", "--set", "net.hidden=32",
-            "--set", "net.strides=[2,1,1,1]"]
-    def navctl(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([NAVCTL, *args], capture_output=True, text=True, timeout=600)
-
+    sets = TINY_SETS
     proc = navctl("train", "--serial", "--algo", "htaradrq", "--env", "open", "--steps", "150", "--out", str(run),
                   "--variant", "fast", "--set", "master_ratio=1", *sets)
     assert proc.returncode == 0, proc.stderr
@@ -390,10 +395,6 @@ def test_replay_ratio_is_kept_on_resume_and_refused_out_of_range(tmp_path):
     sets = ["--set", "height=16", "--set", "width=24", "--set", "batch_size=8", "--set", "seed_steps=40",
             "--set", "eval_every=1000", "--set", "checkpoint_every=50", "--set", "net.filters=8",
             "--set", "net.lstm_hidden=16", "--set", "net.hidden=32", "--set", "net.strides=[2,1,1,1]"]
-
-    def navctl(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([NAVCTL, *args], capture_output=True, text=True, timeout=600)
-
     proc = navctl("train", "--serial", "--algo", "drq", "--env", "open", "--steps", "80", "--out", str(run),
                   "--threads", "1", "--set", "replay_ratio=0.5", *sets)
     assert proc.returncode == 0, proc.stderr
@@ -468,6 +469,47 @@ def test_training_flies_its_layouts_in_turn_and_evaluates_on_the_first(tmp_path,
     for bad in (0, 1025):
         with pytest.raises(ValueError, match="layouts must be"):
             preset("cpu", "drq", layouts=bad)
+
+
+def test_a_run_trained_on_many_layouts_ships_chosen_and_tested_on_layouts_it_never_flew(tmp_path, monkeypatch):
+    """`experiment ship` of a `layouts=N` run: chosen on validation layouts
+    2000-2014, tested on layout 0 and on the unseen layouts 1000-1019 (what
+    `navctl eval` measures there, and what `navctl models` lists); a run whose
+    layouts reach those is refused, and its folder left alone."""
+    sets = [*TINY_SETS, "--set", "layouts=3"]
+    proc = navctl("train", "--serial", "--algo", "sac", "--env", "open", "--steps", "200",
+                  "--out", str(tmp_path / "runs" / "many"), *sets)
+    assert proc.returncode == 0, proc.stderr
+    model = tmp_path / "models" / "sac-open-layouts"
+    proc = navctl("experiment", "ship", "--root", str(tmp_path / "runs"), "--run", "many", "--out", str(model),
+                  "--candidates", "2", "--episodes", "3", "--layout-episodes", "1")
+    assert proc.returncode == 0, proc.stderr
+    assert "on 15 validation episodes (layouts 2000-2014)" in proc.stdout, proc.stdout
+    record = json.loads((model / "EVAL.json").read_text())
+    assert record["episodes"] == 3 and record["layout_seed"] == 0 and "layouts=3" in record["trained"]
+    assert record["selected"]["validation_layouts"] == [2000, 15] and len(record["selected"]["validation_success"]) == 2
+    far = record["unseen_layouts"]
+    assert (far["layout_seed"], far["layouts"], far["episodes"]) == (1000, 20, 20)
+    measured = json.loads(navctl(*far["command"].split()[1:], "--json").stdout)
+    assert (measured["layout_seed"], measured["layouts"]) == (1000, 20)
+    assert measured["success_rate"] == far["success_rate"], "the record is what navctl eval measures there"
+    monkeypatch.setenv("NAVCTL_MODELS", str(tmp_path / "models"))
+    listed = {m["name"]: m for m in json.loads(navctl("models", "--json").stdout)["models"]}
+    assert listed[model.name]["unseen_layouts"]["success_rate"] == far["success_rate"]
+    assert "unseen_layouts" not in listed["htaradrq-A-cpu"]
+    table = {line.split()[0]: line.split() for line in navctl("models").stdout.splitlines()[1:]}
+    assert table[model.name][6] == f"{far['success_rate']:.0%}" and table["htaradrq-A-cpu"][6] == "-"
+    # trained on layouts 0-1000: layout 1000, which it would be tested on, among them
+    wide = tmp_path / "runs" / "wide"
+    shutil.copytree(tmp_path / "runs" / "many", wide)
+    for state in wide.rglob("state.json"):
+        doc = json.loads(state.read_text())
+        doc["config"]["layouts"] = 1001
+        state.write_text(json.dumps(doc))
+    proc = navctl("experiment", "ship", "--root", str(tmp_path / "runs"), "--run", "wide", "--out",
+                  str(tmp_path / "models" / "wide"))
+    assert proc.returncode == 2 and "trained on layouts 0-1000, which hold the layouts" in proc.stderr, proc.stderr
+    assert not (tmp_path / "models" / "wide").exists()
 
 
 def test_training_with_the_square_root_distance_flies_and_records_it(tmp_path, monkeypatch):
