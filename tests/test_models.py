@@ -46,7 +46,8 @@ def test_a_shipped_model_beats_greedy_on_fresh_episodes_as_its_record_says(name,
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_a_shipped_models_record_is_what_eval_measures(name, make_env):
-    """EVAL.json's figure is what `navctl eval` gives on its test episodes.
+    """EVAL.json's figure is what `navctl eval` gives on its test episodes,
+    and on the unseen layouts where a model trained on many records them.
     Within two episodes of 100: another convolution kernel (the channels-last
     encoder, or another CPU's) sums in another order and can flip a near miss,
     as it flipped one episode each on A and B."""
@@ -56,6 +57,11 @@ def test_a_shipped_models_record_is_what_eval_measures(name, make_env):
     env = make_env(record["env"], **agent.cfg.env_options())
     measured = run_episodes(env, AgentPolicy(agent), record["episodes"], seed=record["seed"])
     assert abs(measured.success_rate - record["success_rate"]) <= 0.02, (measured.success_rate, record)
+    if far := record.get("unseen_layouts"):
+        env = make_env(record["env"], layout_seed=far["layout_seed"], layouts=far["layouts"],
+                       **agent.cfg.env_options())
+        measured = run_episodes(env, AgentPolicy(agent), far["episodes"], seed=0)
+        assert abs(measured.success_rate - far["success_rate"]) <= 0.02, (measured.success_rate, far)
 
 
 def test_loading_a_policy_leaves_the_process_on_one_torch_thread():
