@@ -188,9 +188,8 @@ def test_a_checkpoint_whose_config_does_not_fit_is_refused_by_name(tmp_path, dam
 
 def test_train_and_eval_from_the_command_line(tmp_path):
     run = tmp_path / "cli"
-    sets = TINY_SETS
     proc = navctl("train", "--serial", "--algo", "htaradrq", "--env", "open", "--steps", "150", "--out", str(run),
-                  "--variant", "fast", "--set", "master_ratio=1", *sets)
+                  "--variant", "fast", "--set", "master_ratio=1", *TINY_SETS)
     assert proc.returncode == 0, proc.stderr
     assert "eval @ 100" in proc.stdout and "replay:" in proc.stdout and "master ratio 1)" in proc.stdout
     # any run folder ships, its record naming the variant and the train arguments that rebuild its config
@@ -476,9 +475,8 @@ def test_a_run_trained_on_many_layouts_ships_chosen_and_tested_on_layouts_it_nev
     2000-2014, tested on layout 0 and on the unseen layouts 1000-1019 (what
     `navctl eval` measures there, and what `navctl models` lists); a run whose
     layouts reach those is refused, and its folder left alone."""
-    sets = [*TINY_SETS, "--set", "layouts=3"]
     proc = navctl("train", "--serial", "--algo", "sac", "--env", "open", "--steps", "200",
-                  "--out", str(tmp_path / "runs" / "many"), *sets)
+                  "--out", str(tmp_path / "runs" / "many"), *TINY_SETS, "--set", "layouts=3")
     assert proc.returncode == 0, proc.stderr
     model = tmp_path / "models" / "sac-open-layouts"
     proc = navctl("experiment", "ship", "--root", str(tmp_path / "runs"), "--run", "many", "--out", str(model),
