@@ -50,10 +50,14 @@ def fill_random(algo: HTARADrQ, rng: np.random.Generator, per_ring: int) -> None
 # The worker uses only what every navctl version since the learner's first
 # has (preset, HTARADrQ, fill_random), so any older checkout can be measured,
 # plus the process set-up of navctl.common.threads where the tree has it.
+# `preset` lived in navctl.common.config before common/ had its rooms.
 _WORKER = r"""
 import json, resource, sys, time
 import numpy as np, torch
-from navctl.common.algorithm.config import preset
+try:
+    from navctl.common.algorithm.config import preset
+except ModuleNotFoundError:
+    from navctl.common.config import preset
 from navctl.learner.core import HTARADrQ
 from navctl.learner.bench import fill_random
 spec = json.loads(sys.argv[1])
