@@ -86,7 +86,9 @@ for line in sys.stdin:
 
 
 class _Worker:
-    """One code tree's update loop in its own process, driven over a pipe."""
+    """One code tree's update loop in its own process, driven over a pipe.
+    It starts (imports, networks, replay) while the others start too;
+    `ready()` waits for it."""
 
     def __init__(self, name: str, spec: dict[str, Any], tree: Path | None):
         env = dict(os.environ)
@@ -98,6 +100,8 @@ class _Worker:
         self.name = name
         self.proc = subprocess.Popen([sys.executable, "-c", _WORKER, json.dumps(spec)], env=env, text=True,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+    def ready(self) -> None:
         self._read()
 
     def _read(self) -> dict[str, Any]:
@@ -196,6 +200,8 @@ def bench_learner(preset_name: str, algo: str, sets: dict[str, Any], variants: t
     rates: dict[str, dict[str, list[float]]] = {w.name: {k: [] for k in kinds} for w in workers}
     faults: dict[str, list[float]] = {w.name: [] for w in workers}
     try:
+        for w in workers:
+            w.ready()
         for r in range(rounds):
             order = workers if r % 2 == 0 else workers[::-1]
             for kind in kinds:
@@ -207,7 +213,8 @@ def bench_learner(preset_name: str, algo: str, sets: dict[str, Any], variants: t
     finally:
         for w in workers:
             w.close()
-    peak = attainable(preset(preset_name, algo, **sets), device=device)
+    # the machine's rate on the same op, for as long as a round (at most 2 s: it is steady within that)
+    peak = attainable(preset(preset_name, algo, **sets), min(2.0, seconds), device)
     reference = "baseline" if against is not None else variants[0]
     rows = []
     for name, job_sets, tree in jobs:

@@ -99,39 +99,35 @@ def test_a_path_that_cannot_be_written_exits_2_naming_it(tmp_path, args):
     assert proc.returncode == 2 and str(blocked) in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
-def test_bench_learner_writes_update_rates(tmp_path):
-    out = tmp_path / "learner.json"
-    proc = navctl("bench", "learner", "--preset", "cpu", "--algo", "htaradrq", "--seconds", "1", "--out", str(out))
-    assert "sub-policy updates/s" in proc.stdout and "batch 32, 36x64" in proc.stdout
-    row = json.loads(out.read_text())["results"][0]
-    assert row["sub_updates_per_s"] > 0 and row["master_updates_per_s"] > 0 and row["averaged_k"] == 5
-
-
 # The learner before its exact speed-ups, the baseline docs/performance.md
 # measures against: a tree from before common/ had its rooms.
 BEFORE_SPEED_UPS = "825bce9^"
 
 
-def test_bench_learner_measures_the_code_before_the_speed_ups_beside_this_one(tmp_path):
+def test_bench_learner_writes_update_rates_beside_the_code_before_the_speed_ups(tmp_path):
     """--against runs another checkout's update in a worker of its own, rounds
-    interleaved, even one whose modules lived elsewhere."""
+    interleaved, even one whose modules lived elsewhere (this checkout itself
+    where there is no history to take that tree from)."""
     root = Path(__file__).resolve().parent.parent
+    tree = root
     if subprocess.run(["git", "-C", str(root), "rev-parse", "--verify", "-q", BEFORE_SPEED_UPS],
-                      capture_output=True).returncode != 0:
-        pytest.skip("not a git checkout with its history")
-    tree = tmp_path / "before"
-    tree.mkdir()
-    archive = subprocess.run(["git", "-C", str(root), "archive", BEFORE_SPEED_UPS], capture_output=True, check=True)
-    subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, check=True)
+                      capture_output=True).returncode == 0:
+        tree = tmp_path / "before"
+        tree.mkdir()
+        archive = subprocess.run(["git", "-C", str(root), "archive", BEFORE_SPEED_UPS], capture_output=True,
+                                 check=True)
+        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, check=True)
     out = tmp_path / "learner.json"
-    proc = navctl("bench", "learner", "--against", str(tree), "--seconds", "0.3", "--rounds", "1",
-                  "--threads", "1", "--out", str(out))
-    rows = {r["variant"]: r for r in json.loads(out.read_text())["results"]}
-    assert rows["baseline"]["tree"] == str(tree) and rows["baseline"]["sub_updates_per_s"] > 0
-    paper = rows["paper"]
-    assert paper["speedup_against"] == "baseline" and paper["sub_speedup"] == pytest.approx(
-        paper["sub_updates_per_s"] / rows["baseline"]["sub_updates_per_s"])
+    proc = navctl("bench", "learner", "--preset", "cpu", "--algo", "htaradrq", "--against", str(tree),
+                  "--seconds", "0.5", "--rounds", "1", "--threads", "1", "--out", str(out))
+    assert "sub-policy updates/s" in proc.stdout and "batch 32, 36x64" in proc.stdout
     assert "speed-up over baseline" in proc.stdout
+    rows = {r["variant"]: r for r in json.loads(out.read_text())["results"]}
+    paper, baseline = rows["paper"], rows["baseline"]
+    assert paper["sub_updates_per_s"] > 0 and paper["master_updates_per_s"] > 0 and paper["averaged_k"] == 5
+    assert baseline["tree"] == str(tree) and baseline["sub_updates_per_s"] > 0
+    assert paper["speedup_against"] == "baseline" and paper["sub_speedup"] == pytest.approx(
+        paper["sub_updates_per_s"] / baseline["sub_updates_per_s"])
 
 
 def test_plot_bars_takes_labels(tmp_path):

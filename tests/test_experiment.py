@@ -361,8 +361,8 @@ def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(
 
     root = tmp_path / "paper"
     apart = ["--record", str(tmp_path / "r.json")]   # not the repository's record
-    # 54 s: after the trainer has started (the SIGINT case shows it running within ~15 s on 2 cores)
-    limit = ["--hours", "0.015"] if how == "hours" else []
+    # 36 s: after the trainer has started (the SIGINT case shows it running within ~15 s on 2 cores)
+    limit = ["--hours", "0.01"] if how == "hours" else []
     proc = subprocess.Popen([NAVCTL, "experiment", "run", "--root", str(root), "--only", "sac-A-s0", "--actors", "1",
                              "--budget", "1000000", *apart, *limit], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -380,7 +380,7 @@ def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 1, out
     assert "checkpoint at step" in out and "run again to continue" in out
-    assert ("time limit of 0.015 h reached" in out) == (how == "hours"), out
+    assert ("time limit of 0.01 h reached" in out) == (how == "hours"), out
     plan = json.loads(navctl("experiment", "plan", "--root", str(root), "--json", *apart).stdout)
     row = next(r for r in plan["runs"] if r["name"] == "sac-A-s0")
     assert row["steps"] > 0 and row["source"] == str(root)
