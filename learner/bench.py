@@ -186,12 +186,19 @@ def attainable(cfg: TrainConfig, seconds: float = 2.0, device: str = "cpu") -> d
 
 def bench_learner(preset_name: str, algo: str, sets: dict[str, Any], variants: tuple[str, ...] = ("paper",),
                   seconds: float = 5.0, rounds: int = 3, device: str = "cpu", threads: int = 1,
-                  against: Path | None = None) -> dict[str, Any]:
-    """Updates/s of each variant in this checkout (and of the paper's form in
-    the `against` checkout), all interleaved in one run, with the achieved
-    and attainable GFLOP/s. A speed-up is against the baseline tree where one
+                  against: Path | None = None, dtypes: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Updates/s of each variant in this checkout, in each encoder dtype where
+    several are given (named variant+dtype), and of the paper's form in the
+    `against` checkout, all interleaved in one run, with the achieved and
+    attainable GFLOP/s. A speed-up is against the baseline tree where one
     is given, else against the first variant."""
-    jobs = [(v, {**VARIANTS[v], **sets}, None) for v in variants]
+    def in_dtype(d: str) -> dict[str, Any]:
+        return {**sets, "net": {**sets.get("net", {}), "encoder_dtype": d}}
+
+    jobs = [(v, {**VARIANTS[v], **sets}, None) for v in variants] if len(dtypes) < 2 else \
+        [(f"{v}+{d}", {**VARIANTS[v], **in_dtype(d)}, None) for v in variants for d in dtypes]
+    if len(dtypes) == 1:
+        jobs = [(name, {**job_sets, **in_dtype(dtypes[0])}, tree) for name, job_sets, tree in jobs]
     if against is not None:
         jobs.append(("baseline", dict(sets), against))
     workers = [_Worker(name, {"preset": preset_name, "algo": algo, "sets": job_sets, "device": device,
@@ -215,7 +222,7 @@ def bench_learner(preset_name: str, algo: str, sets: dict[str, Any], variants: t
             w.close()
     # the machine's rate on the same op, for as long as a round (at most 2 s: it is steady within that)
     peak = attainable(preset(preset_name, algo, **sets), min(2.0, seconds), device)
-    reference = "baseline" if against is not None else variants[0]
+    reference = "baseline" if against is not None else jobs[0][0]
     rows = []
     for name, job_sets, tree in jobs:
         cfg = preset(preset_name, algo, **job_sets) if tree is None else None

@@ -283,18 +283,24 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
                   against: Optional[Path] = typer.Option(None, "--against", help="another checkout of navctl "
                                                          "(e.g. `git worktree add /tmp/base main`): its paper "
                                                          "update measured in the same run, rounds interleaved"),
+                  dtype: str = typer.Option("", "--dtype", help="encoder dtype(s), comma-separated: float32, "
+                                            "bfloat16; several are measured side by side (bfloat16 pays only "
+                                            "where the CPU or GPU has bfloat16 units)"),
                   sets: list[str] = SetOpt,
                   as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """Sub-policy and master updates per second for a preset (with --set
     overrides), GFLOP/s achieved beside the machine's rate on the same op,
-    and speed-ups between variants or over another checkout."""
+    and speed-ups between variants, encoder dtypes or over another checkout."""
     from navctl.common.algorithm.config import preset as make_preset
 
     variants = tuple(v.strip() for v in variant.split(",") if v.strip())
+    dtypes = tuple(d.strip() for d in dtype.split(",") if d.strip())
     overrides = parse_sets(sets)
     try:
         for v in variants or ("",):
-            make_preset(preset, algo, v, **overrides)
+            for d in dtypes or (None,):
+                net = {**overrides.get("net", {}), **({"encoder_dtype": d} if d else {})}
+                make_preset(preset, algo, v, **{**overrides, **({"net": net} if net else {})})
     except (ValueError, TypeError) as e:
         fail(str(e))
     if against is not None and not (against / "learner" / "core.py").is_file():
@@ -303,7 +309,7 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
     check_device(device)
     from navctl.learner.bench import bench_learner as run
 
-    report = run(preset, algo, overrides, variants, seconds, rounds, device, plan.torch_threads, against)
+    report = run(preset, algo, overrides, variants, seconds, rounds, device, plan.torch_threads, against, dtypes)
 
     def summary() -> None:
         for r in report["results"]:

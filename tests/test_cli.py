@@ -107,7 +107,8 @@ BEFORE_SPEED_UPS = "825bce9^"
 def test_bench_learner_writes_update_rates_beside_the_code_before_the_speed_ups(tmp_path):
     """--against runs another checkout's update in a worker of its own, rounds
     interleaved, even one whose modules lived elsewhere (this checkout itself
-    where there is no history to take that tree from)."""
+    where there is no history to take that tree from); --dtype measures the
+    encoder in each dtype side by side."""
     root = Path(__file__).resolve().parent.parent
     tree = root
     if subprocess.run(["git", "-C", str(root), "rev-parse", "--verify", "-q", BEFORE_SPEED_UPS],
@@ -119,15 +120,20 @@ def test_bench_learner_writes_update_rates_beside_the_code_before_the_speed_ups(
         subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, check=True)
     out = tmp_path / "learner.json"
     proc = navctl("bench", "learner", "--preset", "cpu", "--algo", "htaradrq", "--against", str(tree),
-                  "--seconds", "0.5", "--rounds", "1", "--threads", "1", "--out", str(out))
+                  "--dtype", "float32,bfloat16", "--seconds", "0.5", "--rounds", "1", "--threads", "1",
+                  "--out", str(out))
     assert "sub-policy updates/s" in proc.stdout and "batch 32, 36x64" in proc.stdout
     assert "speed-up over baseline" in proc.stdout
     rows = {r["variant"]: r for r in json.loads(out.read_text())["results"]}
-    paper, baseline = rows["paper"], rows["baseline"]
+    assert set(rows) == {"paper+float32", "paper+bfloat16", "baseline"}
+    paper, baseline = rows["paper+float32"], rows["baseline"]
     assert paper["sub_updates_per_s"] > 0 and paper["master_updates_per_s"] > 0 and paper["averaged_k"] == 5
+    assert paper["encoder_dtype"] == "float32" and rows["paper+bfloat16"]["encoder_dtype"] == "bfloat16"
     assert baseline["tree"] == str(tree) and baseline["sub_updates_per_s"] > 0
     assert paper["speedup_against"] == "baseline" and paper["sub_speedup"] == pytest.approx(
         paper["sub_updates_per_s"] / baseline["sub_updates_per_s"])
+    refused = navctl("bench", "learner", "--dtype", "float16", check=False)
+    assert refused.returncode == 2 and "net.encoder_dtype must be one of float32, bfloat16" in refused.stderr
 
 
 def test_plot_bars_takes_labels(tmp_path):
