@@ -184,21 +184,24 @@ def attainable(cfg: TrainConfig, seconds: float = 2.0, device: str = "cpu") -> d
                 "matmul_gflops": rate(lambda: a @ b, 2 * 1024 ** 3)}
 
 
+def measured(sets: dict[str, Any], variants: tuple[str, ...], dtypes: tuple[str, ...] = ()) -> list[tuple[str, dict]]:
+    """(name, config overrides) of each variant of this checkout, in each
+    encoder dtype (named variant+dtype where several are given)."""
+    def in_dtype(d: str | None) -> dict[str, Any]:
+        return {**sets, "net": {**sets.get("net", {}), "encoder_dtype": d}} if d else sets
+
+    named = len(dtypes) > 1
+    return [(f"{v}+{d}" if named else v, {**VARIANTS[v], **in_dtype(d)}) for v in variants for d in dtypes or (None,)]
+
+
 def bench_learner(preset_name: str, algo: str, sets: dict[str, Any], variants: tuple[str, ...] = ("paper",),
                   seconds: float = 5.0, rounds: int = 3, device: str = "cpu", threads: int = 1,
                   against: Path | None = None, dtypes: tuple[str, ...] = ()) -> dict[str, Any]:
-    """Updates/s of each variant in this checkout, in each encoder dtype where
-    several are given (named variant+dtype), and of the paper's form in the
-    `against` checkout, all interleaved in one run, with the achieved and
-    attainable GFLOP/s. A speed-up is against the baseline tree where one
-    is given, else against the first variant."""
-    def in_dtype(d: str) -> dict[str, Any]:
-        return {**sets, "net": {**sets.get("net", {}), "encoder_dtype": d}}
-
-    jobs = [(v, {**VARIANTS[v], **sets}, None) for v in variants] if len(dtypes) < 2 else \
-        [(f"{v}+{d}", {**VARIANTS[v], **in_dtype(d)}, None) for v in variants for d in dtypes]
-    if len(dtypes) == 1:
-        jobs = [(name, {**job_sets, **in_dtype(dtypes[0])}, tree) for name, job_sets, tree in jobs]
+    """Updates/s of each of `measured`'s configurations, and of the paper's
+    form in the `against` checkout, all interleaved in one run, with the
+    achieved and attainable GFLOP/s. A speed-up is against the baseline tree
+    where one is given, else against the first configuration."""
+    jobs = [(name, job_sets, None) for name, job_sets in measured(sets, variants, dtypes)]
     if against is not None:
         jobs.append(("baseline", dict(sets), against))
     workers = [_Worker(name, {"preset": preset_name, "algo": algo, "sets": job_sets, "device": device,

@@ -291,24 +291,26 @@ def bench_learner(preset: str = typer.Option("cpu", help="cpu or paper"),
     """Sub-policy and master updates per second for a preset (with --set
     overrides), GFLOP/s achieved beside the machine's rate on the same op,
     and speed-ups between variants, encoder dtypes or over another checkout."""
+    from navctl.common.algorithm.config import VARIANTS
     from navctl.common.algorithm.config import preset as make_preset
 
     variants = tuple(v.strip() for v in variant.split(",") if v.strip())
     dtypes = tuple(d.strip() for d in dtype.split(",") if d.strip())
     overrides = parse_sets(sets)
-    try:
-        for v in variants or ("",):
-            for d in dtypes or (None,):
-                net = {**overrides.get("net", {}), **({"encoder_dtype": d} if d else {})}
-                make_preset(preset, algo, v, **{**overrides, **({"net": net} if net else {})})
-    except (ValueError, TypeError) as e:
-        fail(str(e))
+    if not variants or not set(variants) <= set(VARIANTS):
+        fail(f"--variant {variant!r}: one or more of {', '.join(VARIANTS)}")
     if against is not None and not (against / "learner" / "core.py").is_file():
         fail(f"--against {against}: not a navctl checkout (no learner/core.py)")
     plan = torch_threads("bench learner", busy_beside_learner(2, 1), threads)
     check_device(device)
-    from navctl.learner.bench import bench_learner as run
+    from navctl.learner.bench import bench_learner as run  # torch loads after the thread decision
+    from navctl.learner.bench import measured
 
+    try:
+        for _, job_sets in measured(overrides, variants, dtypes):
+            make_preset(preset, algo, **job_sets)
+    except (ValueError, TypeError) as e:
+        fail(str(e))
     report = run(preset, algo, overrides, variants, seconds, rounds, device, plan.torch_threads, against, dtypes)
 
     def summary() -> None:
