@@ -399,8 +399,8 @@ def bench_gpu(workdir: Path = typer.Option(..., "--workdir", help="a new folder 
               minutes: float = bounded(3.0, (0.1, 30.0), help="length of the training run"),
               as_json: bool = JsonOpt, out: Optional[Path] = OutOpt) -> None:
     """A GPU host's figures in one command (under ten minutes): paper and cpu
-    preset updates/s, paper and fast variants, and a short training run's env
-    steps/s with as many actors as the cores allow."""
+    preset updates/s, paper and fast variants in float32 and bfloat16, and a
+    short training run's env steps/s with as many actors as the cores allow."""
     import torch
 
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")

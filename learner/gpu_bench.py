@@ -2,7 +2,9 @@
 fits in ten minutes of device time (GPU machines are lent briefly):
 
 1. the paper preset's sub-policy and master updates/s, paper and fast
-   variants side by side (`bench learner --preset paper --device cuda`);
+   variants, each with the encoder in float32 and under bfloat16 autocast,
+   side by side (`bench learner --preset paper --device cuda --variant
+   paper,fast --dtype float32,bfloat16`);
 2. the same for the cpu preset;
 3. a short training run of the main job's algorithm on the GPU learner with
    as many actor processes as the host's cores allow (the cores less four:
@@ -41,7 +43,7 @@ def bench_gpu(out: Path, device: str, tiny: bool = False, actors: int | None = N
     for name in ("paper", "cpu"):
         log(f"updates/s, {name} preset, on {device} ...")
         learner += bench_learner(name, "htaradrq", dict(sets), ("paper", "fast"), seconds, rounds, device,
-                                 threads)["results"]
+                                 threads, dtypes=("float32", "bfloat16"))["results"]
     n = actors or max(1, min(12, available_cores() - 4))
     log(f"training on {device} with {n} actor process(es) for {train_minutes:g} min ...")
     train_args = ("--algo", "htaradrq", "--preset", "cpu", "--device", device, "--actors", str(n),

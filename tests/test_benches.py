@@ -39,9 +39,12 @@ def test_the_gpu_script_runs_on_a_cpu_with_tiny_sizes(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads(out.read_text())
     rows = {(r["preset"], r["variant"]): r for r in doc["learner"]}
-    assert set(rows) == {("paper", "paper"), ("paper", "fast"), ("cpu", "paper"), ("cpu", "fast")}
+    assert set(rows) == {(p, f"{v}+{d}") for p in ("paper", "cpu") for v in ("paper", "fast")
+                         for d in ("float32", "bfloat16")}
     assert all(r["sub_updates_per_s"] > 0 and r["master_updates_per_s"] > 0 for r in rows.values())
-    assert rows[("cpu", "fast")]["sub_gflop_per_update"] < rows[("cpu", "paper")]["sub_gflop_per_update"] / 2
+    assert all(r["encoder_dtype"] == key[1].split("+")[1] for key, r in rows.items())
+    assert rows[("cpu", "fast+float32")]["sub_gflop_per_update"] < \
+        rows[("cpu", "paper+float32")]["sub_gflop_per_update"] / 2
     assert doc["training"]["exit_code"] == 0 and doc["training"]["env_steps_per_s"] > 0
     proc = navctl("bench", "gpu", "--device", "cuda:99", "--workdir", str(tmp_path / "x"), "--tiny")
     assert proc.returncode == 2 and "--device cuda:99" in proc.stderr and "Traceback" not in proc.stderr
