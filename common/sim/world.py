@@ -306,7 +306,7 @@ def path_distances(free: np.ndarray, goal: tuple[int, int], resolution: float) -
     cell to `goal` (row, column); inf where none. A move passes free cells
     only (`_crossed`). Relaxed to the exact shortest lengths: Bellman-Ford
     on the whole grid at once, as many sweeps as the longest path has moves
-    (B: about 0.1 s)."""
+    (A and B: about 20 ms, C: about 80 ms)."""
     if not free[goal]:
         raise ValueError(f"goal cell {goal} is not free")
     ny, nx = free.shape
@@ -315,22 +315,22 @@ def path_distances(free: np.ndarray, goal: tuple[int, int], resolution: float) -
     def shifted(a: np.ndarray, dj: int, di: int) -> np.ndarray:   # a[j + dj, i + di] (a padded by 2)
         return a[2 + dj:2 + dj + ny, 2 + di:2 + di + nx]
 
-    moves = []
+    moves = []   # (dj, di, cost): the move's length where it is open, inf where not
     for dj, di in _MOVES:
         ok = free & shifted(padded, dj, di)
         for cj, ci in _crossed(dj, di):
             ok &= shifted(padded, cj, ci)
-        moves.append((dj, di, ok, resolution * math.hypot(dj, di)))
+        moves.append((dj, di, np.where(ok, resolution * math.hypot(dj, di), np.inf)))
     dist = np.full((ny + 4, nx + 4), np.inf)
     dist[2 + goal[0], 2 + goal[1]] = 0.0
-    while True:
-        inner = dist[2:-2, 2:-2]
-        new = inner.copy()
-        for dj, di, ok, w in moves:   # through the neighbour at (j + dj, i + di)
-            np.minimum(new, np.where(ok, shifted(dist, dj, di) + w, np.inf), out=new)
+    inner = dist[2:-2, 2:-2]
+    new, via = inner.copy(), np.empty_like(inner)
+    while True:   # the sweeps are many small array ops: each writes into `new` or `via`, allocating nothing
+        for dj, di, cost in moves:   # through the neighbour at (j + dj, i + di)
+            np.minimum(new, np.add(shifted(dist, dj, di), cost, out=via), out=new)
         if np.array_equal(new, inner):
             return new
-        dist[2:-2, 2:-2] = new
+        inner[...] = new
 
 
 def _largest_component(free: np.ndarray) -> np.ndarray:
