@@ -7,6 +7,8 @@ room (`*/commands.py`), wired together in navctl.cli."""
 from __future__ import annotations
 
 import json
+import threading
+import time
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -95,13 +97,30 @@ def progress(as_json: bool) -> Callable[[str], None]:
     return (lambda line: typer.echo(line, err=True)) if as_json else typer.echo
 
 
-def stop_on_signals():
+class SignalStop(threading.Event):
+    """An event that SIGINT/SIGTERM set, whose `wait` wakes at least twice a
+    second. Python runs a signal's handler in the main thread only, once
+    that thread runs again, and the kernel may hand a process's signal to
+    any of its threads (zenoh's, torch's): a main thread asleep in one long
+    wait would hear of it only when the wait ended, and the router, which
+    waits for nothing else, sometimes never stopped."""
+
+    def wait(self, timeout: float | None = None) -> bool:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self.is_set():
+            left = 0.5 if deadline is None else min(0.5, deadline - time.monotonic())
+            if left <= 0:
+                break
+            super().wait(left)
+        return self.is_set()
+
+
+def stop_on_signals() -> SignalStop:
     """SIGINT/SIGTERM set the returned event: long commands finish what is in
     flight, checkpoint and exit."""
     import signal
-    import threading
 
-    stop = threading.Event()
+    stop = SignalStop()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     return stop

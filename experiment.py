@@ -342,7 +342,8 @@ def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, job
     for w in workers:
         w.start()
     for w in workers:
-        w.join()
+        while w.is_alive():   # in slices: this thread runs a signal's handler (the stop) only when it wakes
+            w.join(0.5)
     return not failed.is_set() and pending.empty()
 
 

@@ -65,6 +65,19 @@ def _live_children() -> dict[int, str]:
     return found
 
 
+def signal_another_thread(pid: int, sig: int) -> int:
+    """Send `sig` to process `pid` by way of one of its threads other than
+    the main one (kill(2) on that thread's id: the process's signal, offered
+    to that thread first), as the kernel may deliver any signal sent to a
+    process. Returns the thread's id."""
+    deadline = time.time() + 10
+    while not (others := sorted(int(t.name) for t in Path(f"/proc/{pid}/task").iterdir() if int(t.name) != pid)):
+        assert time.time() < deadline, f"process {pid} has no thread besides its main one"
+        time.sleep(0.1)
+    os.kill(others[-1], sig)
+    return others[-1]
+
+
 @pytest.fixture(autouse=True)
 def no_process_outlives_its_test():
     """A process a test started and forgot (a `finally` that does not stop

@@ -70,8 +70,10 @@ def test_experience_crosses_processes_and_bad_payloads_are_rejected():
 
 
 def test_router_command_carries_messages_between_clients():
+    import signal
     import subprocess
 
+    from conftest import signal_another_thread
     from test_cli import NAVCTL
 
     endpoint = free_tcp_endpoint()
@@ -94,10 +96,14 @@ def test_router_command_carries_messages_between_clients():
         assert got is not None and P.decode(got.payload.to_bytes(), "stats") == stats()
         a.close()
         b.close()
+        # SIGTERM taken by one of zenoh's threads stops it all the same (it
+        # once waited on in its main thread, which never ran the handler)
+        signal_another_thread(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
     finally:
-        proc.terminate()
-        proc.wait(timeout=20)
-    assert proc.returncode == 0
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def test_router_refuses_a_bad_endpoint():

@@ -742,6 +742,41 @@ def test_a_recorder_killed_mid_flight_leaves_every_complete_message_readable(tmp
         read_flight(tmp_path / "junk.mcap")
 
 
+def test_a_recorder_stopped_by_sigterm_closes_its_file_whichever_thread_takes_the_signal(tmp_path):
+    """`deploy record` without --seconds runs until SIGTERM (a service
+    manager's stop); the kernel may hand it to a zenoh thread, and the
+    recorder must still write its summary and exit 0."""
+    import signal
+
+    from conftest import signal_another_thread
+
+    from navctl.deploy.recorder import read_flight
+
+    endpoint = free_tcp_endpoint()
+    session = open_session("peer", listen=[endpoint])
+    flight = tmp_path / "flight.mcap"
+    recorder = _deploy("record", "--vehicle", VEHICLE, "--out", str(flight), "--connect", endpoint)
+    stop = threading.Event()
+    sensor = threading.Thread(target=_sense, args=(session, stop), daemon=True)
+    try:
+        for line in recorder.stdout:   # it has subscribed
+            if line.startswith("recording"):
+                break
+        sensor.start()
+        time.sleep(1.5)
+        signal_another_thread(recorder.pid, signal.SIGTERM)
+        out = recorder.communicate(timeout=15)[0]
+    finally:
+        stop.set()
+        if sensor.is_alive():
+            sensor.join()
+        _stop(recorder)
+        session.close()
+    assert recorder.returncode == 0 and f"wrote {flight}" in out, out
+    got, cut = read_flight(flight)
+    assert cut == "" and len(got["observation"]) >= 5
+
+
 def test_sim_vehicle_obeys_an_onnx_pilot_straight_from_the_bus_twice_and_both_flights_replay(tmp_path):
     """No bridge: the simulated vehicle takes the pilot's commands from the bus;
     the pilot runs the exported ONNX policy and takes its goal from the bus.

@@ -350,13 +350,15 @@ def test_report_draws_attention_and_fills_tables_from_tested_runs(tmp_path):
 
 @pytest.mark.parametrize("how", ["sigint", "hours"])
 def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(tmp_path, how):
-    """SIGINT to `navctl experiment run` alone (not its process group), or its
-    `--hours` running out: the training child gets one SIGINT, checkpoints,
-    and the parent exits 1 saying so."""
+    """SIGINT to `navctl experiment run` alone (not its process group, and
+    taken by one of its threads other than the main one, as the kernel may
+    hand it), or its `--hours` running out: the training child gets one
+    SIGINT, checkpoints, and the parent exits 1 saying so."""
     import signal
     import subprocess
     import time
 
+    from conftest import signal_another_thread
     from test_cli import NAVCTL
 
     root = tmp_path / "paper"
@@ -373,7 +375,7 @@ def test_a_stop_reaches_the_trainer_which_checkpoints_before_the_protocol_exits(
             time.sleep(0.5)
         assert metrics.is_file(), "training never started"
         if how == "sigint":
-            os.kill(proc.pid, signal.SIGINT)
+            signal_another_thread(proc.pid, signal.SIGINT)
         out, _ = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:

@@ -9,7 +9,8 @@ from typing import Optional
 
 import typer
 
-from navctl.clikit import InsecureOpt, RunOpt, ZenohConfigOpt, bounded, default_connect, fail, say_error
+from navctl.clikit import (InsecureOpt, RunOpt, ZenohConfigOpt, bounded, default_connect, fail, say_error,
+                           stop_on_signals)
 
 
 def router(listen: list[str] = typer.Option([], help="endpoint(s) to listen on (default tcp/0.0.0.0:7447, or "
@@ -18,14 +19,9 @@ def router(listen: list[str] = typer.Option([], help="endpoint(s) to listen on (
            zenoh_config: Optional[Path] = typer.Option(None, help="a Zenoh config file (auth, TLS, ACL)"),
            insecure: bool = InsecureOpt) -> None:
     """A Zenoh router (a Python session in router mode) for hosts without zenohd."""
-    import signal
-    import threading
-
     from navctl.common.wire.bus import Exposed, open_session
 
-    done = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: done.set())
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    stop = stop_on_signals()
     if not listen and not zenoh_config:
         listen = ["tcp/0.0.0.0:7447"]
     try:
@@ -37,7 +33,7 @@ def router(listen: list[str] = typer.Option([], help="endpoint(s) to listen on (
         fail(f"cannot start the router: {e}")
     typer.echo(f"router {session.zid()} listening on {', '.join(listen) or 'its config endpoints'}" +
                (f", linked to {', '.join(connect)}" if connect else ""))
-    done.wait()
+    stop.wait()
     session.close()
 
 
