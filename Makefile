@@ -8,7 +8,9 @@
 #                a loopback Zenoh bus (no router), in runs/main (resumed if it
 #                exists; Ctrl-C stops it with a checkpoint, `make run`
 #                continues)
-#   make test  - the test suite (what .ci/run calls)
+#   make test  - the test suite (what .ci/run calls), one pytest-xdist worker
+#                per core (TEST_WORKERS): most tests keep one core busy, and
+#                on 2 cores the suite takes about 11 minutes instead of 20
 #   make demo  - the quick look: every scene flown by the baselines
 #   make test-containers - build the image and run the compose file with
 #                podman (minutes; needs podman, podman-compose, debootstrap;
@@ -23,6 +25,7 @@ RUN_DIR ?= runs/main
 ACTORS ?= 2
 VARIANT ?= fast
 REPLAY_RATIO ?= 0.25
+TEST_WORKERS ?= auto
 
 .PHONY: run test test-containers demo venv clean
 
@@ -46,7 +49,7 @@ demo: $(STAMP)
 	$(VENV)/bin/navctl demo
 
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) $(PYTEST_ARGS)
 
 test-containers: $(STAMP)
 	NAVCTL_PODMAN=1 NAVCTL_PODMAN_BUILD_ARGS="$(PODMAN_BUILD_ARGS)" $(VENV)/bin/python -m pytest -s tests/test_podman.py $(PYTEST_ARGS)

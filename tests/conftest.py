@@ -1,8 +1,11 @@
-"""Shared helpers: small real pybullet scenes built from primitives, and a
-check that no process a test starts outlives it."""
+"""Shared helpers: small real pybullet scenes built from primitives, a
+check that no process a test starts outlives it, and the lock that lets a
+test marked `alone` run while no other does (`make test` runs the suite
+in one pytest-xdist worker per core)."""
 
 from __future__ import annotations
 
+import fcntl
 import os
 import signal
 import time
@@ -76,6 +79,18 @@ def signal_another_thread(pid: int, sig: int) -> int:
         time.sleep(0.1)
     os.kill(others[-1], sig)
     return others[-1]
+
+
+@pytest.fixture(autouse=True)
+def alone_when_marked(request, tmp_path_factory):
+    """Every test holds one lock file of the whole run (all workers') shared;
+    one marked `alone` holds it exclusively, so it starts once the tests in
+    flight have ended and none starts beside it."""
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base   # workers' folders lie in the run's
+    with open(root / "alone.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX if request.node.get_closest_marker("alone") else fcntl.LOCK_SH)
+        yield
 
 
 @pytest.fixture(autouse=True)

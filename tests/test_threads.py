@@ -64,6 +64,7 @@ def test_the_busy_cores_are_read_per_cpu_from_proc_stat():
         threads.busy_cores("", "intr 1\n")
 
 
+@pytest.mark.alone
 @pytest.mark.skipif(not os.path.exists("/proc/stat"), reason="Linux's /proc/stat")
 def test_work_elsewhere_counts_while_it_runs_and_not_once_it_stops():
     """The 1-minute load average, read before, still counted a run stopped a
