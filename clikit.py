@@ -102,8 +102,8 @@ class SignalStop(threading.Event):
     second. Python runs a signal's handler in the main thread only, once
     that thread runs again, and the kernel may hand a process's signal to
     any of its threads (zenoh's, torch's): a main thread asleep in one long
-    wait would hear of it only when the wait ended, and the router, which
-    waits for nothing else, sometimes never stopped."""
+    wait would hear of it only when the wait ended (for the router, which
+    waits for the signal alone, never)."""
 
     def wait(self, timeout: float | None = None) -> bool:
         deadline = None if timeout is None else time.monotonic() + timeout

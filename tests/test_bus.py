@@ -96,8 +96,8 @@ def test_router_command_carries_messages_between_clients():
         assert got is not None and P.decode(got.payload.to_bytes(), "stats") == stats()
         a.close()
         b.close()
-        # SIGTERM taken by one of zenoh's threads stops it all the same (it
-        # once waited on in its main thread, which never ran the handler)
+        # SIGTERM taken by one of zenoh's threads stops it all the same (its
+        # handler runs in the main thread, which must wake for it)
         signal_another_thread(proc.pid, signal.SIGTERM)
         assert proc.wait(timeout=10) == 0
     finally:
