@@ -10,7 +10,7 @@
 #                continues)
 #   make test  - the test suite (what .ci/run calls), one pytest-xdist worker
 #                per core (TEST_WORKERS): most tests keep one core busy, and
-#                on 2 cores the suite takes about 11 minutes instead of 20
+#                on 2 cores the suite takes about 11 minutes (20 in one process)
 #   make demo  - the quick look: every scene flown by the baselines
 #   make test-containers - build the image and run the compose file with
 #                podman (minutes; needs podman, podman-compose, debootstrap;
