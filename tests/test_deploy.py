@@ -702,12 +702,9 @@ def test_killing_the_pilot_holds_within_the_deadman_then_requests_loiter(fresh_c
     assert bridge.returncode == 0
 
 
-def test_a_recorder_killed_mid_flight_leaves_every_complete_message_readable(tmp_path):
-    """SIGKILL: no MCAP summary is written. The reader takes what the file
-    holds up to the cut (all but the chunk being filled) and says so; a file
-    that is no MCAP at all is refused by name."""
-    from navctl.deploy.recorder import read_flight
-
+def _record_sensing(tmp_path, seconds: float, end) -> tuple[Path, subprocess.Popen, str]:
+    """`deploy record` of a sensor at 10 Hz for `seconds`, then `end(recorder)`,
+    which stops it and returns the rest of its output."""
     endpoint = free_tcp_endpoint()
     session = open_session("peer", listen=[endpoint])
     flight = tmp_path / "flight.mcap"
@@ -719,15 +716,30 @@ def test_a_recorder_killed_mid_flight_leaves_every_complete_message_readable(tmp
             if line.startswith("recording"):
                 break
         sensor.start()
-        time.sleep(5.0)   # 50 observations of about 13 KB each in JSON: several CHUNK_BYTES chunks
-        recorder.kill()
-        recorder.wait(20)
+        time.sleep(seconds)
+        out = end(recorder)
     finally:
         stop.set()
         if sensor.is_alive():
             sensor.join()
         _stop(recorder)
         session.close()
+    return flight, recorder, out
+
+
+def test_a_recorder_killed_mid_flight_leaves_every_complete_message_readable(tmp_path):
+    """SIGKILL: no MCAP summary is written. The reader takes what the file
+    holds up to the cut (all but the chunk being filled) and says so; a file
+    that is no MCAP at all is refused by name."""
+    from navctl.deploy.recorder import read_flight
+
+    def kill(recorder: subprocess.Popen) -> str:
+        recorder.kill()
+        recorder.wait(20)
+        return ""
+
+    # 50 observations of about 13 KB each in JSON: several CHUNK_BYTES chunks
+    flight, _, _ = _record_sensing(tmp_path, 5.0, kill)
     got, cut = read_flight(flight)
     assert cut.startswith("cut short after"), "a killed recorder writes no summary"
     seqs = [o.seq for o in got["observation"]]
@@ -752,26 +764,11 @@ def test_a_recorder_stopped_by_sigterm_closes_its_file_whichever_thread_takes_th
 
     from navctl.deploy.recorder import read_flight
 
-    endpoint = free_tcp_endpoint()
-    session = open_session("peer", listen=[endpoint])
-    flight = tmp_path / "flight.mcap"
-    recorder = _deploy("record", "--vehicle", VEHICLE, "--out", str(flight), "--connect", endpoint)
-    stop = threading.Event()
-    sensor = threading.Thread(target=_sense, args=(session, stop), daemon=True)
-    try:
-        for line in recorder.stdout:   # it has subscribed
-            if line.startswith("recording"):
-                break
-        sensor.start()
-        time.sleep(1.5)
+    def terminate(recorder: subprocess.Popen) -> str:
         signal_another_thread(recorder.pid, signal.SIGTERM)
-        out = recorder.communicate(timeout=15)[0]
-    finally:
-        stop.set()
-        if sensor.is_alive():
-            sensor.join()
-        _stop(recorder)
-        session.close()
+        return recorder.communicate(timeout=15)[0]
+
+    flight, recorder, out = _record_sensing(tmp_path, 1.5, terminate)
     assert recorder.returncode == 0 and f"wrote {flight}" in out, out
     got, cut = read_flight(flight)
     assert cut == "" and len(got["observation"]) >= 5
