@@ -12,8 +12,8 @@ import typer
 
 from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, ConnectOpt, EnvOpt, InsecureOpt, JsonOpt, LayoutOpt, LayoutsOpt,
                            OutOpt, RunOpt, SeedOpt, SetOpt, VariantOpt, ZenohConfigOpt, bounded, check_device, diverged,
-                           fail, give_evaluation, give_result, make_env, parse_sets, progress, run_config, scenes,
-                           stop_on_signals, torch_threads)
+                           fail, give_evaluation, give_result, make_env, parse_sets, progress, run_config, say_error,
+                           scenes, stop_on_signals, torch_threads)
 from navctl.common.threads import busy_beside_learner
 
 
@@ -419,7 +419,11 @@ def bench_gpu(workdir: Path = typer.Option(..., "--workdir", help="a new folder 
                        f"{r['master_updates_per_s']:.1f} master updates/s on {r['device_name']} "
                        f"({r['sub_gflops']:.0f} GFLOP/s)")
         t = report["training"]
-        typer.echo(f"training, cpu preset, {t['actors']} actors: {t.get('env_steps_per_s') or 0:.1f} env steps/s, "
-                   f"{t.get('updates_per_s') or 0:.1f} updates/s (learner's last progress record)")
+        if "problem" not in t:
+            typer.echo(f"training, cpu preset, {t['actors']} actors: {t['env_steps_per_s']:.1f} env steps/s, "
+                       f"{t['updates_per_s'] or 0:.1f} updates/s (learner's last progress record)")
 
     give_result(report, as_json, out, summary)
+    if "problem" in report["training"]:
+        say_error(f"no training figures: {report['training']['problem']}")
+        raise typer.Exit(1)

@@ -50,5 +50,20 @@ def bench_gpu(out: Path, device: str, tiny: bool = False, actors: int | None = N
                   "--set", "eval_every=1000000", *_as_set_args(sets))
     run = time_to_success(Path(out) / "train", "A", None, train_minutes, train_args, log)
     return {"benchmark": "gpu", "device": device, "tiny": tiny, "learner": learner,
-            "training": {"actors": n, "minutes": train_minutes, "exit_code": run["exit_code"],
-                         "command": run["command"], **run["last_progress"]}}
+            "training": training_record(run, n, Path(out) / "train" / "train.log")}
+
+
+def training_record(run: dict[str, Any], actors: int, train_log: Path) -> dict[str, Any]:
+    """The training run's figures, and where it gave none (it stopped with an
+    error, or the learner wrote no progress record with rates before the time
+    ran out: start-up on a busy host can take longer than a short run) a
+    `problem` that says which and where to look, so that a missing figure
+    never reads as a measured 0 env steps/s."""
+    record = {"actors": actors, "minutes": run["minutes"], "exit_code": run["exit_code"],
+              "command": run["command"], "env_steps_per_s": None, "updates_per_s": None, **run["last_progress"]}
+    if run["exit_code"] not in (0, None):
+        record["problem"] = f"the training run exited with code {run['exit_code']}: see {train_log}"
+    elif record["env_steps_per_s"] is None:
+        record["problem"] = (f"the learner reported no rates within {run['minutes']:g} min (start-up took the whole "
+                             f"run): see {train_log}, and give a longer --minutes")
+    return record

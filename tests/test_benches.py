@@ -34,7 +34,7 @@ def test_time_to_success_stops_at_the_target_and_draws_the_curve(tmp_path):
 
 def test_the_gpu_script_runs_on_a_cpu_with_tiny_sizes(tmp_path):
     out = tmp_path / "gpu.json"
-    proc = navctl("bench", "gpu", "--device", "cpu", "--tiny", "--actors", "1", "--minutes", "0.35",
+    proc = navctl("bench", "gpu", "--device", "cpu", "--tiny", "--actors", "1", "--minutes", "0.5",
                   "--workdir", str(tmp_path / "gpu"), "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads(out.read_text())
@@ -48,3 +48,19 @@ def test_the_gpu_script_runs_on_a_cpu_with_tiny_sizes(tmp_path):
     assert doc["training"]["exit_code"] == 0 and doc["training"]["env_steps_per_s"] > 0
     proc = navctl("bench", "gpu", "--device", "cuda:99", "--workdir", str(tmp_path / "x"), "--tiny")
     assert proc.returncode == 2 and "--device cuda:99" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_training_run_without_figures_is_named_never_a_measured_zero(tmp_path):
+    from navctl.learner.gpu_bench import training_record
+    from navctl.learner.time_bench import time_to_success
+
+    # a real `navctl train` child that refuses its arguments at once
+    run = time_to_success(tmp_path / "t", "A", None, 1.0, ("--set", "no_such_field=1"), lambda line: None)
+    record = training_record(run, 1, tmp_path / "t" / "train.log")
+    assert run["exit_code"] == 2 and record["env_steps_per_s"] is None
+    assert "exited with code 2" in record["problem"] and "train.log" in record["problem"]
+    # a run that stopped cleanly before the learner's first rates (start-up took the whole run)
+    quiet = {**run, "exit_code": 0, "last_progress": {}}
+    assert "no rates within 1 min" in training_record(quiet, 1, tmp_path / "log")["problem"]
+    measured = {**quiet, "last_progress": {"env_steps_per_s": 41.5, "updates_per_s": 10.2, "actors": 1, "step": 900}}
+    assert "problem" not in training_record(measured, 1, tmp_path / "log")
