@@ -22,7 +22,7 @@ from typing import Any, Callable
 
 from navctl.common.threads import available_cores
 from navctl.learner.bench import bench_learner
-from navctl.learner.time_bench import time_to_success
+from navctl.learner.time_bench import TRAIN_LOG, time_to_success
 
 TINY_SETS: dict[str, Any] = {"height": 16, "width": 24, "batch_size": 8,
                              "net": {"filters": 8, "strides": (2, 1, 1, 1), "lstm_hidden": 16, "hidden": 32,
@@ -50,7 +50,7 @@ def bench_gpu(out: Path, device: str, tiny: bool = False, actors: int | None = N
                   "--set", "eval_every=1000000", *_as_set_args(sets))
     run = time_to_success(Path(out) / "train", "A", None, train_minutes, train_args, log)
     return {"benchmark": "gpu", "device": device, "tiny": tiny, "learner": learner,
-            "training": training_record(run, n, Path(out) / "train" / "train.log")}
+            "training": training_record(run, n, Path(out) / "train" / TRAIN_LOG)}
 
 
 def training_record(run: dict[str, Any], actors: int, train_log: Path) -> dict[str, Any]:
@@ -61,7 +61,7 @@ def training_record(run: dict[str, Any], actors: int, train_log: Path) -> dict[s
     never reads as a measured 0 env steps/s."""
     record = {"actors": actors, "minutes": run["minutes"], "exit_code": run["exit_code"],
               "command": run["command"], "env_steps_per_s": None, "updates_per_s": None, **run["last_progress"]}
-    if run["exit_code"] not in (0, None):
+    if run["exit_code"] != 0:
         record["problem"] = f"the training run exited with code {run['exit_code']}: see {train_log}"
     elif record["env_steps_per_s"] is None:
         record["problem"] = (f"the learner reported no rates within {run['minutes']:g} min (start-up took the whole "

@@ -24,6 +24,8 @@ from typing import Any, Callable
 
 from navctl.common import runfolder
 
+TRAIN_LOG = "train.log"  # the training child's output, in the bench's folder
+
 
 def _records(metrics: Path, offset: int) -> tuple[list[dict[str, Any]], int]:
     """Complete eval and train records appended to `metrics` after byte `offset`."""
@@ -63,7 +65,7 @@ def time_to_success(out: Path, env: str = "A", target: float | None = 0.9, minut
     out.mkdir(parents=True)
     cmd = [sys.executable, "-m", "navctl.cli", "train", "--env", env, "--out", str(out / "run"), *train_args]
     t0 = time.time()
-    with (out / "train.log").open("w") as train_log:
+    with (out / TRAIN_LOG).open("w") as train_log:
         child = subprocess.Popen(cmd, stdout=train_log, stderr=subprocess.STDOUT)
         curve: list[dict[str, Any]] = []
         offset, reached, rates = 0, None, {}
