@@ -18,7 +18,7 @@ import typer
 from navctl.actors import commands as actors
 from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, JsonOpt, OutOpt, SetOpt, VariantOpt, bounded, check_device,
                            command_group, diverged, fail, give_result, parse_sets, run_config, say_error, scenes,
-                           stop_on_signals, torch_threads)
+                           stop_if_trained, stop_on_signals, torch_threads)
 from navctl.common.sim import commands as sim
 from navctl.common.threads import busy_beside_learner
 from navctl.common.wire import commands as wire
@@ -80,6 +80,7 @@ def train(algo: str = AlgoOpt,
         fail(str(e))
     envs = scenes(env, None if serial else actors)
     cfg = run_config(algo, preset, steps, sets, resume, out, variant)
+    stop_if_trained(cfg, out, resume)
     if serial and (len(envs) > 1 or device != "cpu"):
         fail("--serial flies one scene on the CPU; several scenes or a GPU need actors")
     stop = stop_on_signals()

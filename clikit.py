@@ -198,6 +198,20 @@ def run_config(algo: str, preset: str, steps: Optional[int], items: list[str], r
         fail(str(e))
 
 
+def stop_if_trained(cfg, out: Path, resume: bool) -> None:
+    """On --resume of a run whose newest checkpoint is at its env-step
+    budget: one line and exit 0 before anything starts. Started, the learner
+    would update (up to its limiter's slack) with no new data and overwrite
+    the final checkpoint, the one that was evaluated."""
+    from navctl.common import runfolder
+
+    done = runfolder.trained_steps(out) if resume else 0
+    if resume and done >= cfg.total_steps:
+        typer.echo(f"{out} is at its budget: {done} of {cfg.total_steps} env steps trained, nothing to do "
+                   f"(--resume --steps N trains on to N)")
+        raise typer.Exit(0)
+
+
 def torch_threads(role: str, others: int, requested: Optional[int]):
     """This process's torch threads (navctl.common.threads), decided and
     applied before torch is imported, and said on the first line."""

@@ -13,7 +13,7 @@ import typer
 from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, ConnectOpt, EnvOpt, InsecureOpt, JsonOpt, LayoutOpt, LayoutsOpt,
                            OutOpt, RunOpt, SeedOpt, SetOpt, VariantOpt, ZenohConfigOpt, bounded, check_device, diverged,
                            fail, give_evaluation, give_result, make_env, parse_sets, progress, run_config, say_error,
-                           scenes, stop_on_signals, torch_threads)
+                           scenes, stop_if_trained, stop_on_signals, torch_threads)
 from navctl.common.threads import busy_beside_learner
 
 
@@ -57,6 +57,7 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
         fail(str(e))
     resume = resume or (resume_if_any and runfolder.latest_checkpoint(out) is not None)
     cfg = run_config(algo, preset, steps, sets, resume, out, variant)
+    stop_if_trained(cfg, out, resume)
     scenes(env)
     torch_threads("learner", local_actors, threads)
     check_device(device)

@@ -247,8 +247,8 @@ def test_readme_training(tmp_path):
     sh = Shell(tmp_path)
     sh.run("navctl train --algo htaradrq --env B --out runs/h-B")
     sh.run("navctl train --serial --algo drq --env A --steps 30000 --out runs/d-A")
-    resumed = sh.run("navctl train --resume --out runs/h-B").stdout
-    assert "resumed" in resumed and "checkpoint at step" in resumed
+    resumed = sh.run("navctl train --resume --out runs/h-B").stdout   # the run is at its (tiny) budget
+    assert "is at its budget" in resumed and "nothing to do" in resumed
     result = sh.run("navctl eval --checkpoint runs/h-B --env B --episodes 100").stdout
     assert "success" in result and "3 episodes" in result
     sh.run("navctl plot curves runs/h-B runs/d-A --out curves.png")

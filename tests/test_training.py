@@ -407,6 +407,30 @@ def test_replay_ratio_is_kept_on_resume_and_refused_out_of_range(tmp_path):
         assert proc.returncode == 2 and "replay_ratio must be" in proc.stderr, (bad, proc.stderr)
 
 
+def test_a_run_at_its_budget_resumes_to_nothing_and_trains_on_with_more_steps(tmp_path):
+    """`make run` again after the run has finished: every resuming command
+    says the run is at its budget and exits 0 before it starts anything,
+    so no update runs without data and the final checkpoint and curve stay
+    byte for byte what was tested. `--steps` beyond the budget trains on."""
+    run = tmp_path / "done"
+    train_serial(quick("drq", total_steps=120), "open", run, seed=0, log=quiet)
+
+    def files() -> dict[str, bytes]:
+        return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+
+    before = files()
+    for args in (["train", "--resume", "--actors", "1"], ["train", "--serial", "--resume"],
+                 ["learner", "up", "--run", "done", "--resume"], ["learner", "up", "--run", "done", "--resume-if-any"]):
+        proc = navctl(*args, "--out", str(run))
+        assert proc.returncode == 0, (args, proc.stderr)
+        assert re.search(r"is at its budget: \d+ of 120 env steps trained, nothing to do", proc.stdout), \
+            (args, proc.stdout)
+        assert files() == before, args
+    proc = navctl("train", "--serial", "--resume", "--steps", "160", "--out", str(run))
+    assert proc.returncode == 0, proc.stderr
+    assert runfolder.trained_steps(run) >= 160
+
+
 def test_train_records_show_who_flew_and_a_shared_replay_balances_the_updates(tmp_path):
     """Every train record of a hierarchical run counts the transitions each
     sub-policy flew; with `shared_sub_replay` the sub-policies' updates stay
