@@ -10,12 +10,15 @@ import json
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional
 
 import typer
 
 from navctl.common.files import write_atomic
 from navctl.common.sim.scenes import MAX_LAYOUTS
+
+if TYPE_CHECKING:
+    from navctl.common.algorithm.config import TrainConfig
 
 
 class _Group(typer.core.TyperGroup):
@@ -198,15 +201,14 @@ def run_config(algo: str, preset: str, steps: Optional[int], items: list[str], r
         fail(str(e))
 
 
-def stop_if_trained(cfg, out: Path, resume: bool) -> None:
+def stop_if_trained(cfg: TrainConfig, out: Path, resume: bool) -> None:
     """On --resume of a run whose newest checkpoint is at its env-step
     budget: one line and exit 0 before anything starts. Started, the learner
     would update (up to its limiter's slack) with no new data and overwrite
     the final checkpoint, the one that was evaluated."""
     from navctl.common import runfolder
 
-    done = runfolder.trained_steps(out) if resume else 0
-    if resume and done >= cfg.total_steps:
+    if resume and (done := runfolder.trained_steps(out)) >= cfg.total_steps:
         typer.echo(f"{out} is at its budget: {done} of {cfg.total_steps} env steps trained, nothing to do "
                    f"(--resume --steps N trains on to N)")
         raise typer.Exit(0)
