@@ -16,9 +16,9 @@ from typing import Optional
 import typer
 
 from navctl.actors import commands as actors
-from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, JsonOpt, OutOpt, SetOpt, VariantOpt, bounded, check_device,
-                           command_group, diverged, fail, give_result, parse_sets, run_config, say_error, scenes,
-                           stop_if_trained, stop_on_signals, torch_threads)
+from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, JsonOpt, OutOpt, PresetOpt, RunVariantOpt, SetOpt, VariantOpt,
+                           bounded, check_device, command_group, diverged, fail, give_result, parse_sets, run_config,
+                           say_error, scenes, stop_if_trained, stop_on_signals, torch_threads)
 from navctl.common.sim import commands as sim
 from navctl.common.threads import busy_beside_learner
 from navctl.common.wire import commands as wire
@@ -52,10 +52,10 @@ for group, name, face in FACES:
     group.command(name)(face)
 
 
-def train(algo: str = AlgoOpt,
+def train(algo: Optional[str] = AlgoOpt,
           env: Optional[str] = typer.Option(None, "--env", "-e", help="scene(s): A, B, C, open; A,B,C spreads "
                                             "actors (default A; on --resume the run's own)"),
-          preset: str = typer.Option("cpu", help="cpu or paper"), variant: str = VariantOpt,
+          preset: Optional[str] = PresetOpt, variant: Optional[str] = RunVariantOpt,
           steps: Optional[int] = typer.Option(None, help="env steps (default: the preset's)"),
           seed: Optional[int] = typer.Option(None, help="default 0; on --resume the run's own"),
           out: Path = typer.Option(..., "--out", "-o"),
@@ -84,9 +84,9 @@ def train(algo: str = AlgoOpt,
     if serial and (len(envs) > 1 or device != "cpu"):
         fail("--serial flies one scene on the CPU; several scenes or a GPU need actors")
     stop = stop_on_signals()
-    from navctl.common.algorithm.config import variant_of
+    from navctl.common.algorithm.config import PRESETS, named, variant_of
 
-    typer.echo(f"train {cfg.algo.name} on {env} ({preset} preset, {variant_of(cfg)} variant, {cfg.height}x"
+    typer.echo(f"train {cfg.algo.name} on {env} ({named(PRESETS, cfg)} preset, {variant_of(cfg)} variant, {cfg.height}x"
                f"{cfg.width}, batch {cfg.batch_size}, replay ratio {cfg.replay_ratio:g}"
                + (f", master ratio {cfg.master_ratio:g}" if cfg.algo.hierarchical and cfg.master_ratio else "")
                + (f", layouts 0-{cfg.layouts - 1}" if cfg.layouts > 1 else "")

@@ -144,10 +144,14 @@ LayoutOpt = typer.Option(0, "--layout-seed", help="layout of the scene; other se
 LayoutsOpt = typer.Option(1, "--layouts", min=1, max=MAX_LAYOUTS, help="fly the layouts --layout-seed ... +N-1 in turn "
                           "(episode seed mod N): many unseen layouts in one evaluation")
 RunOpt = typer.Option(..., "--run", help="the run's name on the bus (letters, digits, _ and -)")
-AlgoOpt = typer.Option("htaradrq", help="sac, drq, adrq, taradrq, htaradrq or switches a+b")
+AlgoOpt = typer.Option(None, help="sac, drq, adrq, taradrq, htaradrq or switches a+b (default htaradrq; on "
+                       "--resume the run's own)")
+PresetOpt = typer.Option(None, help="cpu or paper (default cpu; on --resume the run's own)")
 SetOpt = typer.Option([], "--set", help="override a config field: key=value or net.key=value")
-VariantOpt = typer.Option("paper", "--variant", help="paper (the paper's update) or fast (one augmented view "
-                          "each, Eq. 2's estimates on one target trunk: docs/performance.md)")
+VARIANT_HELP = ("paper (the paper's update) or fast (one augmented view each, Eq. 2's estimates on one target "
+                "trunk: docs/performance.md)")
+VariantOpt = typer.Option("paper", "--variant", help=VARIANT_HELP)
+RunVariantOpt = typer.Option(None, "--variant", help=VARIANT_HELP + "; default paper, on --resume the run's own")
 
 
 def or_fail(fn: Callable, *args):
@@ -182,21 +186,26 @@ def parse_sets(items: list[str]) -> dict:
     return or_fail(parse, items)
 
 
-def run_config(algo: str, preset: str, steps: Optional[int], items: list[str], resume: bool, out: Path,
-               variant: str = "paper"):
-    """The run's TrainConfig: a preset in a variant with --set overrides, or on
-    --resume the checkpoint's own config with them (networks cannot change
-    then; the variant is in the config's fields)."""
+def run_config(algo: Optional[str], preset: Optional[str], steps: Optional[int], items: list[str], resume: bool,
+               out: Path, variant: Optional[str]):
+    """The run's TrainConfig: a preset in a variant with --set overrides
+    (htaradrq, cpu and paper where not given), or on --resume the
+    checkpoint's own config with them. A resumed run keeps its algorithm,
+    preset, variant and networks: given ones that differ are refused."""
     from navctl.common.algorithm import checkpoint
     from navctl.common.algorithm.config import preset as make_preset
-    from navctl.common.algorithm.config import resumed
+    from navctl.common.algorithm.config import resume_refusal, resumed
 
-    overrides = parse_sets(items)
-    if steps is not None:
-        overrides["total_steps"] = steps
     try:
-        return resumed(checkpoint.config_of(out), overrides) if resume else \
-            make_preset(preset, algo, variant, **overrides)
+        overrides = parse_sets(items)
+        if steps is not None:
+            overrides["total_steps"] = steps
+        if not resume:
+            return make_preset(preset or "cpu", algo or "htaradrq", variant or "paper", **overrides)
+        old = checkpoint.config_of(out)
+        if why := resume_refusal(old, overrides, algo, preset, variant):
+            fail(f"{out} {why}")
+        return resumed(old, overrides)
     except (ValueError, TypeError) as e:   # CheckpointError is a ValueError
         fail(str(e))
 

@@ -11,15 +11,16 @@ from typing import Optional
 import typer
 
 from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, ConnectOpt, EnvOpt, InsecureOpt, JsonOpt, LayoutOpt, LayoutsOpt,
-                           OutOpt, RunOpt, SeedOpt, SetOpt, VariantOpt, ZenohConfigOpt, bounded, check_device, diverged,
-                           fail, give_evaluation, give_result, make_env, parse_sets, progress, run_config, say_error,
-                           scenes, stop_if_trained, stop_on_signals, torch_threads)
+                           OutOpt, PresetOpt, RunOpt, RunVariantOpt, SeedOpt, SetOpt, VariantOpt, ZenohConfigOpt,
+                           bounded, check_device, diverged, fail, give_evaluation, give_result, make_env, parse_sets,
+                           progress, run_config, say_error, scenes, stop_if_trained, stop_on_signals, torch_threads)
 from navctl.common.threads import busy_beside_learner
 
 
-def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Option("cpu", help="cpu or paper"),
-               variant: str = VariantOpt,
-               env: str = typer.Option("A", "--env", help="scene(s) the actors fly (recorded in run.json)"),
+def learner_up(run: str = RunOpt, algo: Optional[str] = AlgoOpt, preset: Optional[str] = PresetOpt,
+               variant: Optional[str] = RunVariantOpt,
+               env: Optional[str] = typer.Option(None, "--env", help="scene(s) the actors fly, recorded in run.json "
+                                                 "(default A; on --resume the run's own)"),
                out: Path = typer.Option(..., "--out", "-o"),
                listen: list[str] = typer.Option([], "--listen", help="endpoint(s) (default tcp/127.0.0.1:7447 "
                                                 "without --connect/--zenoh-config); tcp/0.0.0.0:7447 for other hosts"),
@@ -29,7 +30,8 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
                                                   help="resume if --out has a checkpoint, else start it (what a "
                                                        "restarted container or pod needs)"),
                steps: Optional[int] = typer.Option(None, help="env steps (default: the preset's)"),
-               seed: int = typer.Option(0), free_running: bool = typer.Option(False, help="ignore the insert ratio"),
+               seed: Optional[int] = typer.Option(None, help="default 0; on --resume the run's own"),
+               free_running: bool = typer.Option(False, help="ignore the insert ratio"),
                publish_every: int = typer.Option(20, min=1, help="sub updates between weight publications"),
                max_policy_lag: int = typer.Option(5000, min=0, help="drop batches acted this many versions ago"),
                checkpoint_every: float = bounded(300.0, (1.0, 86_400.0), help="seconds between checkpoints"),
@@ -56,6 +58,10 @@ def learner_up(run: str = RunOpt, algo: str = AlgoOpt, preset: str = typer.Optio
     except P.ProtocolError as e:
         fail(str(e))
     resume = resume or (resume_if_any and runfolder.latest_checkpoint(out) is not None)
+    try:
+        env, seed = runfolder.scenes_and_seed(out, resume, env, seed)
+    except runfolder.RunError as e:
+        fail(str(e))
     cfg = run_config(algo, preset, steps, sets, resume, out, variant)
     stop_if_trained(cfg, out, resume)
     scenes(env)

@@ -350,7 +350,8 @@ class Learner:
             t.start()
         where = ([f"listening on {', '.join(opts.listen)}"] if opts.listen else []) + \
             ([f"connected to {', '.join(opts.connect)}"] if opts.connect else [])
-        self.log(f"learner of run {opts.run!r} ({self.cfg.algo.name}) up, " + (", ".join(where) or "on its config's bus"))
+        self.log(f"learner of run {opts.run!r} ({self.cfg.algo.name} on {','.join(self.scenes) or 'any scene'}) up, "
+                 + (", ".join(where) or "on its config's bus"))
         t_last = t_ckpt = time.monotonic()
         u_last, s_last = sum(c.sub_updates), c.env_steps
         final_eval = self.cfg.total_steps // self.cfg.eval_every * self.cfg.eval_every

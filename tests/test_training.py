@@ -431,6 +431,52 @@ def test_a_run_at_its_budget_resumes_to_nothing_and_trains_on_with_more_steps(tm
     assert runfolder.trained_steps(run) >= 160
 
 
+def test_a_resumed_run_keeps_its_algorithm_preset_variant_scenes_and_seed(tmp_path):
+    """--algo, --preset, --variant, --env and --seed that differ from the
+    run's own are refused on --resume, by `train` and `learner up` alike,
+    before anything changes in the folder (they were ignored: the run went
+    on as itself under a command line that said otherwise). The command
+    line the run was started with resumes it, and without --env a resumed
+    learner serves the run's own scenes, not the default A."""
+    run = tmp_path / "r"
+    start = ["--algo", "drq", "--variant", "fast", "--env", "open", "--seed", "2", *TINY_SETS]
+    proc = navctl("train", "--serial", *start, "--steps", "90", "--out", str(run))
+    assert proc.returncode == 0, proc.stderr
+
+    def files() -> dict[str, bytes]:
+        return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+
+    before = files()
+    for flag, value, says in (("--algo", "sac", "trains drq: --resume keeps its algorithm (--algo sac refused)"),
+                              ("--variant", "paper", "trains with the fast variant: --resume keeps it (--variant "
+                                                     "paper refused, it would change aug_queries, aug_targets"),
+                              ("--preset", "cpu", "trains with a preset of its own: --resume keeps it (--preset cpu "
+                                                  "refused, it would change batch_size, height"),
+                              ("--env", "A", "trains on open"), ("--seed", "0", "has seed 2")):
+        for command in (["train", "--serial"], *([["learner", "up", "--run", "r"]] if flag in ("--variant", "--env")
+                                                 else [])):   # both read the same refusals: two of them suffice
+            refused = navctl(*command, "--resume", "--steps", "200", "--out", str(run), flag, value)
+            assert refused.returncode == 2 and says in refused.stderr, (command, flag, refused.stderr)
+            assert files() == before, (command, flag)
+    proc = navctl("train", "--serial", "--resume", *start, "--steps", "120", "--out", str(run))
+    assert proc.returncode == 0, proc.stderr
+    assert "train drq on open (custom preset, fast variant" in proc.stdout, proc.stdout
+    assert runfolder.trained_steps(run) >= 120
+    from navctl.common.wire.bus import free_tcp_endpoint
+
+    learner = subprocess.Popen([NAVCTL, "learner", "up", "--run", "r", "--resume", "--steps", "200", "--out", str(run),
+                                "--listen", free_tcp_endpoint()], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    said = []
+    for line in learner.stdout:
+        said.append(line)
+        if " up, listening on " in line:
+            break
+    learner.terminate()
+    said.append(learner.communicate(timeout=60)[0])
+    assert learner.returncode == 0 and "learner of run 'r' (drq on open) up" in "".join(said), "".join(said)
+
+
 def test_train_records_show_who_flew_and_a_shared_replay_balances_the_updates(tmp_path):
     """Every train record of a hierarchical run counts the transitions each
     sub-policy flew; with `shared_sub_replay` the sub-policies' updates stay

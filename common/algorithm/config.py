@@ -346,15 +346,60 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
+def _plain(value: Any) -> Any:
+    """A field's value as JSON gives it back (tuples are lists), to compare."""
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _fields(entry: dict[str, Any]) -> dict[str, Any]:
+    """A preset's, variant's or override set's fields by `_flat`'s names."""
+    return {**{k: v for k, v in entry.items() if k != "net"},
+            **{f"net.{k}": v for k, v in entry.get("net", {}).items()}}
+
+
+def _entry(table: dict[str, dict[str, Any]], name: str) -> dict[str, Any]:
+    """Every field some entry of `table` (PRESETS or VARIANTS) sets, at the
+    value entry `name` gives it: TrainConfig's default where it sets none
+    (the defaults are Table I's, the paper preset and variant)."""
+    base = _flat(TrainConfig())
+    own = _fields(table[name])
+    return {k: _plain(own.get(k, base[k])) for entry in table.values() for k in _fields(entry)}
+
+
+def named(table: dict[str, dict[str, Any]], cfg: TrainConfig) -> str:
+    """The entry of PRESETS or VARIANTS whose fields `cfg` has, or "custom"."""
+    flat = _flat(cfg)
+    return next((name for name in table
+                 if all(_plain(flat[k]) == v for k, v in _entry(table, name).items())), "custom")
+
+
 def variant_of(cfg: TrainConfig) -> str:
     """The name of the variant whose fields `cfg` has, or "custom"."""
-    base = TrainConfig()
-    for name, fields_ in reversed(list(VARIANTS.items())):   # "paper" (no fields) last
-        if all(getattr(cfg, k) == v for k, v in fields_.items()) and \
-                all(getattr(cfg, k) == getattr(base, k) for other in VARIANTS.values() for k in other
-                    if k not in fields_):
-            return name
-    return "custom"
+    return named(VARIANTS, cfg)
+
+
+def resume_refusal(old: TrainConfig, overrides: dict[str, Any], algo: str | None, preset_name: str | None,
+                   variant: str | None) -> str | None:
+    """Why `--algo`, `--preset` or `--variant` cannot go with --resume of a run
+    with config `old`, or None. A resumed run keeps its algorithm, preset and
+    variant (its name and records say what it trains); the flags it was
+    started with pass, with the same --set items, so one command line can
+    start and then resume a run (a restarted container's). --set may still
+    change any field but the networks'."""
+    if algo is not None and switches_from(algo) != old.algo:
+        return f"trains {old.algo.name}: --resume keeps its algorithm (--algo {algo} refused)"
+    given, flat = _fields(overrides), _flat(old)
+    for flag, table, name in (("preset", PRESETS, preset_name), ("variant", VARIANTS, variant)):
+        if name is None:
+            continue
+        if name not in table:
+            raise ValueError(f"unknown {flag} {name!r}; choose one of {', '.join(table)}")
+        differ = [k for k, v in _entry(table, name).items() if k not in given and _plain(flat[k]) != v]
+        if differ:
+            own = named(table, old)
+            return (f"trains with {f'the {own} {flag}' if own != 'custom' else f'a {flag} of its own'}: --resume "
+                    f"keeps it (--{flag} {name} refused, it would change {', '.join(sorted(differ))})")
+    return None
 
 
 def preset(name: str, algo: str | Switches = "htaradrq", variant: str = "paper", **overrides: Any) -> TrainConfig:
@@ -376,9 +421,7 @@ def preset(name: str, algo: str | Switches = "htaradrq", variant: str = "paper",
 
 def _flat(cfg: TrainConfig) -> dict[str, Any]:
     """Every field but the algorithm's switches, `net.` fields by that name."""
-    d = cfg.to_dict()
-    return {**{k: v for k, v in d.items() if k not in ("algo", "algo_name", "net")},
-            **{f"net.{k}": v for k, v in d["net"].items()}}
+    return _fields({k: v for k, v in cfg.to_dict().items() if k not in ("algo", "algo_name")})
 
 
 def train_arguments(cfg: TrainConfig) -> list[str]:
