@@ -75,7 +75,7 @@ class Stopped(Exception):
 
 
 class ConfigChanged(Exception):
-    """The learner now trains another configuration: exit, the supervisor restarts us."""
+    """The learner now trains another configuration or other scenes: exit, the supervisor restarts us."""
 
 
 MAX_VERSION_RATE = 1_000.0  # weight versions per second no learner exceeds (an H100 makes ~100)
@@ -193,9 +193,9 @@ class Link:
             if self.weights is w:
                 self.weights = None
 
-    def refuse(self, w: P.Weights, error: Exception) -> None:
+    def refuse(self, w: P.Weights, error: Exception, reason: str = "weights") -> None:
         """A copy that did not load: dropped, the actor keeps what it has."""
-        self.rejected.add(P.ProtocolError(f"weights v{w.version}: {error}", reason="weights"))
+        self.rejected.add(P.ProtocolError(f"weights v{w.version}: {error}", reason=reason))
         with self.lock:
             if self.weights is w:
                 self.weights = None
@@ -233,6 +233,7 @@ class Actor:
         self.config_json = ""
         self.agent: Agent | None = None
         self.version = -1
+        self.scene_refused = ""   # the learner whose weights were refused for their scenes, said once
         self.queue: deque[P.Experience] = deque()
         self.sent_since_status, self.seen_status = 0, 0
         self.episodes = self.env_steps = self.successes = self.collisions = self.timeouts = 0
@@ -265,6 +266,15 @@ class Actor:
         w = self.link.take()
         if w is None:
             return self.agent is not None
+        if w.scenes and self.spec.env not in w.scenes.split(","):
+            said = f"the learner of {self.spec.run!r} trains on {w.scenes}, not on {self.spec.env}"
+            if self.agent is not None:
+                raise ConfigChanged(said)
+            if self.scene_refused != w.learner:   # said once per learner, counted every time
+                self.log(f"{self.spec.actor}: {said}: not flying (check --env)")
+                self.scene_refused = w.learner
+            self.link.refuse(w, ValueError(said), reason="scene")
+            return False
         if self.agent is None:
             cfg = TrainConfig.from_dict(json.loads(w.config))
             agent = Agent.fresh(cfg, seed=self.spec.seed)

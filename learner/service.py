@@ -46,6 +46,7 @@ from navctl.common import runfolder
 from navctl.common.algorithm import checkpoint
 from navctl.common.algorithm.config import TrainConfig
 from navctl.common.evaluation import EvalResult
+from navctl.common.sim.scenes import scene_list
 from navctl.common.wire import protocol as P
 from navctl.learner.contract import Contract
 from navctl.learner.core import HTARADrQ, TrainingDiverged
@@ -85,7 +86,7 @@ class Learner:
     def __init__(self, cfg: TrainConfig, opts: LearnerOptions, env: str = "?", seed: int = 0,
                  log: Callable[[str], None] = print):
         self.opts, self.log = opts, log
-        self.scenes = [e for e in env.split(",") if e and e != "?"]
+        self.scenes = scene_list(env) if env != "?" else []
         out = Path(opts.out)
         if not opts.resume and runfolder.holds_run(out):
             raise runfolder.RunError(f"{out} already holds a run: pass --resume or another --out")
@@ -254,7 +255,8 @@ class Learner:
             raise TrainingDiverged(f"the weights at v{c.version} are not finite: not published")
         agent = self.algo.make_agent(0)
         self.weights_msg = P.encode(P.Weights(learner=self.incarnation, version=c.version, algo=self.cfg.algo.name,
-                                              config=self.config_json, tensors=agent.weights_blob()))
+                                              config=self.config_json, tensors=agent.weights_blob(),
+                                              scenes=",".join(self.scenes)))
         self.weights_pub.put(self.weights_msg)
 
     def _save(self) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 
 import msgpack
 import numpy as np
@@ -60,6 +61,7 @@ def test_round_trips():
     assert back.seq == 3 and back.actor == "actor-0"
     w = weights()
     assert P.decode(P.encode(w), "weights").tensors == w.tensors
+    assert P.decode(P.encode(replace(w, scenes="A,B,open")), "weights").scenes == "A,B,open"
     assert P.decode(P.encode(stats()), "stats") == stats()
     assert P.decode(P.encode(status()), "learner_status") == status()
     assert P.decode(P.encode(report()), "eval") == report()
@@ -105,6 +107,11 @@ def bad_payloads() -> list[tuple[str, bytes, str, str]]:
                                  ("config of another algo", w.config.replace('"augment": true', '"augment": false'),
                                   "config trains sac, the message says drq")):
         cases.append((label, P.encode(P.Weights(w.learner, w.version, w.algo, config, w.tensors)), "weights", match))
+    for label, scenes, match in (("scenes unknown", "B,Z", "unknown scene 'Z'"),
+                                 ("scenes not as keys", "Corridor", "not written as scene keys"),
+                                 ("scenes with a gap", "A,,B", "not written as scene keys")):
+        cases.append((label, P.encode(P.Weights(w.learner, w.version, w.algo, w.config, w.tensors, scenes)),
+                      "weights", f"weights: scenes {scenes!r}: {match}"))
 
     def variant(label: str, match: str, **changes):
         body = {**good, **changes}

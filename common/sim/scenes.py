@@ -474,16 +474,16 @@ def depth_range(keys: list[str], config: Any = None) -> float:
 
 
 def scene_list(env: str, actors: int | None = None) -> list[str]:
-    """The scenes of a comma list (`A,B,C`), each checked, so a bad name
-    fails before any work; with `actors`, checked that they fly every scene
-    (actor i flies scene i mod the number of scenes, so fewer actors leave
-    scenes unflown). ValueError naming the problem."""
-    envs = [e.strip() for e in env.split(",") if e.strip()]
+    """The scenes of a comma list (`A,B,C`, or names and gymnasium ids), each
+    checked, so a bad name fails before any work, and given by key (A for
+    ObstacleCourse), so two processes compare what they fly; with `actors`,
+    checked that they fly every scene (actor i flies scene i mod the number
+    of scenes, so fewer actors leave scenes unflown). ValueError naming the
+    problem."""
+    envs = [scene_spec(e).key for e in env.split(",") if e.strip()]
     if not envs:
         raise ValueError("--env names no scene")
-    for e in envs:
-        scene_spec(e)
-    depth_range([scene_spec(e).key for e in envs])
+    depth_range(envs)
     scenes = len(dict.fromkeys(envs))
     if actors is not None and actors < scenes:
         raise ValueError(f"{actors} actor(s) cannot fly {scenes} scenes ({env}): actor i flies scene i mod "

@@ -28,8 +28,9 @@ import numpy as np
 
 from navctl.common.algorithm.config import TrainConfig
 from navctl.common.sim.observation import STATE_SIZE
+from navctl.common.sim.scenes import scene_list
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 ROOT = "navctl"
 MAX_MESSAGE_BYTES = 64 * 2 ** 20          # transitions, stats, status
 MAX_WEIGHTS_BYTES = 512 * 2 ** 20         # the paper preset's networks are ~10 MB
@@ -421,13 +422,16 @@ _EXPERIENCE_ARRAYS: dict[str, tuple[str, tuple]] = {
 class Weights:
     """The acting networks. `config` (TrainConfig JSON) lets an actor that
     knows nothing but the run name build matching networks. `learner` is the
-    publishing process's incarnation: versions are ordered within one."""
+    publishing process's incarnation: versions are ordered within one.
+    `scenes` are the run's (scene keys joined by commas, "" for any): an
+    actor told to fly another one does not train the run on it."""
 
     learner: str
     version: int
     algo: str
     config: str
     tensors: bytes  # safetensors
+    scenes: str = ""
 
     kind = "weights"
 
@@ -783,6 +787,11 @@ def _check_weights(m: Weights) -> None:
         raise ProtocolError(f"weights: config is not one this navctl reads ({e})") from None
     if algo != m.algo:
         raise ProtocolError(f"weights: config trains {algo}, the message says {m.algo}")
+    try:
+        if m.scenes and scene_list(m.scenes) != m.scenes.split(","):
+            raise ValueError("not written as scene keys")
+    except ValueError as e:
+        raise ProtocolError(f"weights: scenes {m.scenes[:80]!r}: {e}") from None
 
 
 def _check_safetensors(data: bytes) -> None:
