@@ -26,6 +26,11 @@ ACTORS ?= 2
 VARIANT ?= fast
 REPLAY_RATIO ?= 0.25
 TEST_WORKERS ?= auto
+# VARIANT and REPLAY_RATIO given (on make's command line or in the environment)
+# go with a resume too: a variant that is not the run's is refused, a replay
+# ratio holds from then on
+RESUME_ARGS := $(if $(filter command line environment,$(origin VARIANT)),--variant $(VARIANT)) \
+	$(if $(filter command line environment,$(origin REPLAY_RATIO)),--set replay_ratio=$(REPLAY_RATIO))
 
 .PHONY: run test test-containers demo venv clean
 
@@ -39,7 +44,7 @@ $(STAMP): pyproject.toml
 
 run: $(STAMP)
 	if [ -f $(RUN_DIR)/checkpoints/latest ]; then \
-		$(VENV)/bin/navctl train --resume --actors $(ACTORS) --out $(RUN_DIR); \
+		$(VENV)/bin/navctl train --resume --actors $(ACTORS) --out $(RUN_DIR) $(RESUME_ARGS); \
 	else \
 		$(VENV)/bin/navctl train --algo htaradrq --variant $(VARIANT) --set replay_ratio=$(REPLAY_RATIO) \
 			--env A --preset cpu --actors $(ACTORS) --out $(RUN_DIR); \

@@ -86,8 +86,8 @@ def train(algo: Optional[str] = AlgoOpt,
     stop = stop_on_signals()
     from navctl.common.algorithm.config import PRESETS, named, variant_of
 
-    typer.echo(f"train {cfg.algo.name} on {env} ({named(PRESETS, cfg)} preset, {variant_of(cfg)} variant, {cfg.height}x"
-               f"{cfg.width}, batch {cfg.batch_size}, replay ratio {cfg.replay_ratio:g}"
+    typer.echo(f"train {cfg.algo.name} on {env} ({named(PRESETS, cfg)} preset, {variant_of(cfg)} variant, "
+               f"{cfg.height}x{cfg.width}, batch {cfg.batch_size}, replay ratio {cfg.replay_ratio:g}"
                + (f", master ratio {cfg.master_ratio:g}" if cfg.algo.hierarchical and cfg.master_ratio else "")
                + (f", layouts 0-{cfg.layouts - 1}" if cfg.layouts > 1 else "")
                + (f", goal distance as {cfg.distance_input}(d / scale)" if cfg.distance_input != "linear" else "")

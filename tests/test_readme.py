@@ -173,22 +173,27 @@ def test_every_readme_command_is_run_by_a_test():
             assert run.split()[:2] == line.split()[:2], line
 
 
+def make_run(run_dir: Path, *variables: str) -> tuple[list[str], list[str]]:
+    """`make run`'s two commands, for a new run and a resume, as make expands
+    them (`make -n`, which runs nothing) with `variables` on its command line."""
+    env = {k: v for k, v in os.environ.items()   # as on a fresh shell: no variables from a `make test` around us
+           if k not in ("VARIANT", "REPLAY_RATIO", "ACTORS", "RUN_DIR", "MAKEFLAGS", "MFLAGS", "MAKELEVEL")}
+    shown = subprocess.run(["make", "-n", "-s", "run", f"RUN_DIR={run_dir}", *variables], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=60, check=True).stdout
+    fresh = re.search(r"else \\\n\s+\S+/bin/(navctl train .*?); \\\n\s*fi", shown, re.S).group(1)
+    resume = re.search(r"then \\\n\s+\S+/bin/(navctl train --resume .*?); \\", shown).group(1)
+    return shlex.split(fresh.replace("\\\n", " ")), shlex.split(resume)
+
+
 def test_readme_main_job_runs_as_make_run_would(tmp_path):
-    """`make run`'s command (read from the Makefile, its variables as the
-    Makefile sets them) with a small budget: a learner and two actor
-    processes (plus an evaluator) on a loopback bus train, evaluate and
-    checkpoint; then `make run`'s resume command continues the run."""
-    rule = (ROOT / "Makefile").read_text().split("\nrun:", 1)[1].split("\n\n", 1)[0]
-    values = dict(re.findall(r"^(\w+) \?= (.+)$", (ROOT / "Makefile").read_text(), re.M))
-    fresh = re.search(r"else \\\n\s+\$\(VENV\)/bin/(navctl train .*?); \\\n\s+fi", rule, re.S).group(1)
-    resume = re.search(r"then \\\n\s+\$\(VENV\)/bin/(navctl train --resume .*?); \\", rule).group(1)
-
-    def expand(cmd: str) -> list[str]:
-        cmd = re.sub(r"\$\((\w+)\)", lambda m: values[m.group(1)], " ".join(cmd.replace("\\\n", " ").split()))
-        return shlex.split(cmd.replace(values["RUN_DIR"], str(tmp_path / "main")))
-
+    """`make run`'s command (as make expands it) with a small budget: a
+    learner and two actor processes (plus an evaluator) on a loopback bus
+    train, evaluate and checkpoint; then `make run`'s resume command
+    continues the run, and `make run VARIANT=paper`'s refuses to resume it
+    as the paper's form."""
     run, env = tmp_path / "main", Shell(tmp_path).env
-    first = expand(fresh) + ["--steps", "500", *shlex.split(SMALL.replace("eval_every=200", "eval_every=300"))]
+    fresh, resume = make_run(run)
+    first = fresh + ["--steps", "500", *shlex.split(SMALL.replace("eval_every=200", "eval_every=300"))]
     assert first[:2] == ["navctl", "train"] and "--variant" in first and "replay_ratio=0.25" in first
     proc = subprocess.run(first, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
@@ -216,7 +221,11 @@ def test_readme_main_job_runs_as_make_run_would(tmp_path):
     # resumed to a larger budget: the new evaluator's catch-up at once repeats the
     # 300-step boundary the first run evaluated, and that repeat is not logged
     before = {r["step"] // 300 for r in records if r["kind"] == "eval"}
-    proc = subprocess.run(expand(resume) + ["--steps", str(c["env_steps"] + 400)], cwd=tmp_path, env=env,
+    refused = subprocess.run(make_run(run, "VARIANT=paper", "REPLAY_RATIO=1")[1], cwd=tmp_path, env=env,
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "trains with the fast variant: --resume keeps it (--variant paper refused" \
+        in refused.stderr, refused.stderr
+    proc = subprocess.run(resume + ["--steps", str(c["env_steps"] + 400)], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "resumed" in proc.stdout and "checkpoint at step" in proc.stdout
