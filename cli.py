@@ -17,8 +17,8 @@ import typer
 
 from navctl.actors import commands as actors
 from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, JsonOpt, OutOpt, PresetOpt, RunVariantOpt, SetOpt, VariantOpt,
-                           bounded, check_device, command_group, diverged, fail, give_result, parse_sets, run_config,
-                           say_error, scenes, stop_if_trained, stop_on_signals, torch_threads)
+                           bounded, check_device, command_group, diverged, fail, give_result, or_fail, parse_sets,
+                           run_config, say_error, scenes, stop_if_trained, stop_on_signals, torch_threads)
 from navctl.common.sim import commands as sim
 from navctl.common.threads import busy_beside_learner
 from navctl.common.wire import commands as wire
@@ -74,15 +74,13 @@ def train(algo: Optional[str] = AlgoOpt,
     from navctl.common.algorithm import checkpoint
     from navctl.learner.core import TrainingDiverged
 
-    try:
-        env, seed = runfolder.scenes_and_seed(out, resume, env, seed)
-    except runfolder.RunError as e:
-        fail(str(e))
+    env, seed = or_fail(runfolder.scenes_and_seed, out, resume, env, seed)
     envs = scenes(env, None if serial else actors)
     cfg = run_config(algo, preset, steps, sets, resume, out, variant)
     stop_if_trained(cfg, out, resume)
     if serial and (len(envs) > 1 or device != "cpu"):
         fail("--serial flies one scene on the CPU; several scenes or a GPU need actors")
+    or_fail(runfolder.claim, out)
     stop = stop_on_signals()
     from navctl.common.algorithm.config import PRESETS, named, variant_of
 

@@ -8,11 +8,14 @@ metadata comes here; the checkpoints inside are navctl.common.algorithm.checkpoi
     RUN/metrics.jsonl     progress and evaluation records (navctl.learner.metrics)
     RUN/tb/               TensorBoard scalars
     RUN/checkpoints/      step_*/ folders and `latest` (navctl.common.algorithm.checkpoint)
+    RUN/.lock             held (flock) by the one process that trains the run (`claim`)
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +31,8 @@ META = "run.json"
 METRICS = "metrics.jsonl"
 TENSORBOARD = "tb"
 CHECKPOINTS = "checkpoints"
+LOCK = ".lock"
+_claimed: dict[Path, int] = {}   # run folders this process trains, and the lock's file descriptor
 
 
 class RunError(ValueError):
@@ -56,6 +61,30 @@ class RunMeta:
 def holds_run(out: Path) -> bool:
     """True once a run in `out` has written a checkpoint."""
     return (Path(out) / CHECKPOINTS / "latest").exists()
+
+
+def claim(out: Path) -> None:
+    """Make this process the one that trains the run in `out` until it exits:
+    an exclusive lock on RUN/.lock, which the kernel lets go of however the
+    process ends (so a kill leaves no stale lock). RunError where another
+    process holds it: two trainers of one folder (`make run` in two
+    terminals) would each overwrite the other's checkpoints and interleave
+    their metrics. Claiming a folder twice in one process is a no-op."""
+    out = Path(out).resolve()
+    if out in _claimed:
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise RunError(f"{out} is being trained by another process (pid {holder}): stop it first, or train "
+                       f"into another --out") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    _claimed[out] = fd
 
 
 def normalisation_of(env: str, cfg: TrainConfig) -> Normalisation:

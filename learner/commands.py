@@ -12,8 +12,9 @@ import typer
 
 from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, ConnectOpt, EnvOpt, InsecureOpt, JsonOpt, LayoutOpt, LayoutsOpt,
                            OutOpt, PresetOpt, RunOpt, RunVariantOpt, SeedOpt, SetOpt, VariantOpt, ZenohConfigOpt,
-                           bounded, check_device, diverged, fail, give_evaluation, give_result, make_env, parse_sets,
-                           progress, run_config, say_error, scenes, stop_if_trained, stop_on_signals, torch_threads)
+                           bounded, check_device, diverged, fail, give_evaluation, give_result, make_env, or_fail,
+                           parse_sets, progress, run_config, say_error, scenes, stop_if_trained, stop_on_signals,
+                           torch_threads)
 from navctl.common.threads import busy_beside_learner
 
 
@@ -58,13 +59,11 @@ def learner_up(run: str = RunOpt, algo: Optional[str] = AlgoOpt, preset: Optiona
     except P.ProtocolError as e:
         fail(str(e))
     resume = resume or (resume_if_any and runfolder.latest_checkpoint(out) is not None)
-    try:
-        env, seed = runfolder.scenes_and_seed(out, resume, env, seed)
-    except runfolder.RunError as e:
-        fail(str(e))
+    env, seed = or_fail(runfolder.scenes_and_seed, out, resume, env, seed)
     cfg = run_config(algo, preset, steps, sets, resume, out, variant)
     stop_if_trained(cfg, out, resume)
     scenes(env)
+    or_fail(runfolder.claim, out)
     torch_threads("learner", local_actors, threads)
     check_device(device)
     stop = stop_on_signals()

@@ -477,6 +477,40 @@ def test_a_resumed_run_keeps_its_algorithm_preset_variant_scenes_and_seed(tmp_pa
     assert learner.returncode == 0 and "learner of run 'r' (drq on open) up" in "".join(said), "".join(said)
 
 
+def test_one_process_trains_a_run_folder_at_a_time(tmp_path):
+    """A second `train` or `learner up` on a folder that a running process
+    trains is refused before it writes anything there (two of them, `make
+    run` in two terminals, each overwrote the other's checkpoints and
+    interleaved their metrics); the lock goes with its holder, even one
+    killed by SIGKILL, and the folder can be trained again."""
+    import signal
+    import time
+
+    run = tmp_path / "busy"
+    first = subprocess.Popen([NAVCTL, "train", "--serial", "--algo", "sac", "--env", "open", "--steps", "100000",
+                              "--out", str(run), *TINY_SETS, "--set", "seed_steps=100000"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not runfolder.holds_run(run):   # its first checkpoint, at 100 steps
+            assert time.time() < deadline and first.poll() is None, first.stderr.read() if first.poll() else ""
+            time.sleep(0.2)
+        said = f"{run} is being trained by another process (pid {first.pid}): stop it first"
+        for args in (["train", "--serial", "--resume"], ["train", "--resume", "--actors", "1"],
+                     ["learner", "up", "--run", "busy", "--resume-if-any"], ["train", "--serial", "--env", "open"]):
+            config = (run / "config.json").read_bytes()
+            proc = navctl(*args, *TINY_SETS, "--out", str(run))
+            assert proc.returncode == 2 and said in proc.stderr, (args, proc.stderr)
+            assert (run / "config.json").read_bytes() == config and first.poll() is None
+    finally:
+        first.send_signal(signal.SIGKILL)
+        first.wait(60)
+    steps = runfolder.trained_steps(run) + 50   # its checkpoints every 100 steps
+    proc = navctl("train", "--serial", "--resume", "--steps", str(steps), "--out", str(run))
+    assert proc.returncode == 0, proc.stderr
+    assert runfolder.trained_steps(run) >= steps
+
+
 def test_train_records_show_who_flew_and_a_shared_replay_balances_the_updates(tmp_path):
     """Every train record of a hierarchical run counts the transitions each
     sub-policy flew; with `shared_sub_replay` the sub-policies' updates stay
