@@ -80,7 +80,6 @@ def train(algo: Optional[str] = AlgoOpt,
     stop_if_trained(cfg, out, resume)
     if serial and (len(envs) > 1 or device != "cpu"):
         fail("--serial flies one scene on the CPU; several scenes or a GPU need actors")
-    or_fail(runfolder.claim, out)
     stop = stop_on_signals()
     from navctl.common.algorithm.config import PRESETS, named, variant_of
 
@@ -96,6 +95,7 @@ def train(algo: Optional[str] = AlgoOpt,
     torch_threads("serial" if serial else "learner", 0 if serial else busy_beside_learner(actors, len(set(envs))), threads)
     check_device(device)
     try:
+        runfolder.claim(out)   # the last check: nothing is written before it
         if serial:
             from navctl.learner.serial import train_serial
 

@@ -63,7 +63,6 @@ def learner_up(run: str = RunOpt, algo: Optional[str] = AlgoOpt, preset: Optiona
     cfg = run_config(algo, preset, steps, sets, resume, out, variant)
     stop_if_trained(cfg, out, resume)
     scenes(env)
-    or_fail(runfolder.claim, out)
     torch_threads("learner", local_actors, threads)
     check_device(device)
     stop = stop_on_signals()
@@ -75,6 +74,7 @@ def learner_up(run: str = RunOpt, algo: Optional[str] = AlgoOpt, preset: Optiona
                           insecure=insecure)
     try:
         session_config("peer", listen, connect, zenoh_config, insecure=insecure, exposes=LEARNER_EXPOSES)
+        runfolder.claim(out)   # the last check: nothing is written before it
         Learner(cfg, opts, env, seed, typer.echo).run(stop=stop.is_set)
     except (checkpoint.CheckpointError, runfolder.RunError, Exposed) as e:
         fail(str(e))
