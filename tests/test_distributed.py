@@ -259,7 +259,7 @@ def test_an_actor_told_another_scene_than_the_runs_does_not_train_it(tmp_path):
     actor of B flies and its experience arrives; the actor of A says once
     why it does not fly, refuses every copy of the weights (counted) and
     sends nothing. Without the scenes in the weights, it trained the B run
-    on A without a word."""
+    on A without a word. `navctl actors` without --env flies B."""
     endpoint = free_tcp_endpoint()
     cfg = preset("cpu", "drq", height=16, width=24, net=TINY_NET, seed_steps=10 ** 6, total_steps=10 ** 7)
     learner = Learner(cfg, LearnerOptions(run="sc", out=tmp_path / "sc", listen=[endpoint], status_every_s=0.2),
@@ -269,20 +269,28 @@ def test_an_actor_told_another_scene_than_the_runs_does_not_train_it(tmp_path):
     actors = subprocess.Popen([NAVCTL, "actors", "--n", "2", "--run", "sc", "--env", "A,B", "--connect", endpoint,
                                "--prefix", "s", "--no-evaluators"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                               text=True)
-    bus = Bus(endpoint, "sc")
+    bus, default = Bus(endpoint, "sc"), None
     try:
         bus.wait(lambda: "s-0" in bus.stats and bus.stats["s-0"].rejected >= 3 and "s-1" in bus.stats
                  and bus.stats["s-1"].env_steps > 0 and learner.ingest.counts.transitions > 0)
         a, b = bus.stats["s-0"], bus.stats["s-1"]
         assert (a.env, a.env_steps, a.episodes) == ("A", 0, 0) and b.env == "B"
         assert "s-1" in learner.ingest.actors and "s-0" not in learner.ingest.actors   # nothing of A's arrived
+        # without --env, the actors fly the run's own scenes, as the learner's weights say
+        default = subprocess.Popen([NAVCTL, "actors", "--n", "1", "--run", "sc", "--connect", endpoint, "--prefix", "d",
+                                    "--no-evaluators"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        bus.wait(lambda: "d-0" in bus.stats and bus.stats["d-0"].env_steps > 0 and "d-0" in learner.ingest.actors)
+        assert bus.stats["d-0"].env == "B" and bus.stats["d-0"].rejected == 0
     finally:
-        actors.send_signal(signal.SIGINT)
+        for proc in (actors, default):
+            if proc is not None:
+                proc.send_signal(signal.SIGINT)
         said = actors.communicate(timeout=60)[0]
         stop.set()
         bus.close()
     refusal = "s-0: the learner of 'sc' trains on B, not on A: not flying (check --env)"
     assert said.count(refusal) == 1 and "s-1: the learner" not in said, said
+    assert "supervising 1 actor(s) of run 'sc' on B" in default.communicate(timeout=60)[0]
 
 
 def _pid_alive(pid: int) -> bool:
