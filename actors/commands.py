@@ -74,14 +74,15 @@ def run_scenes(run: str, connect: list[str], zenoh_config: Optional[Path], insec
     try:
         while not stop.is_set():
             for reply in session.get(keys.weights, timeout=1.0):
+                if reply.ok is None:
+                    continue
                 try:
-                    weights = P.decode_sample(reply.ok, keys.weights) if reply.ok is not None else None
+                    weights = P.decode_sample(reply.ok, keys.weights)
                 except P.ProtocolError:
                     continue   # counted by the actors, which see every copy; here only the scenes matter
-                if weights is not None:
-                    if not weights.scenes:
-                        fail(f"the learner of run {run!r} does not say which scenes it trains on: give --env")
-                    return weights.scenes
+                if not weights.scenes:
+                    fail(f"the learner of run {run!r} does not say which scenes it trains on: give --env")
+                return weights.scenes
             if not said:
                 typer.echo(f"waiting for a learner of run {run!r} to say its scenes (--env to give them)")
                 said = True

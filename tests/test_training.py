@@ -42,6 +42,11 @@ def quiet(_: str) -> None:
     pass
 
 
+def folder_files(folder: Path) -> dict[str, bytes]:
+    """Every file under `folder` and its bytes: to show that a command changed nothing there."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
 @pytest.mark.parametrize("algo", ["sac", "drq", "adrq", "taradrq", "htaradrq"])
 def test_smoke_run_of_every_algorithm(tmp_path, algo):
     algo_state = train_serial(quick(algo), "open", tmp_path / algo, seed=0, log=quiet)
@@ -415,17 +420,14 @@ def test_a_run_at_its_budget_resumes_to_nothing_and_trains_on_with_more_steps(tm
     run = tmp_path / "done"
     train_serial(quick("drq", total_steps=120), "open", run, seed=0, log=quiet)
 
-    def files() -> dict[str, bytes]:
-        return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
-
-    before = files()
+    before = folder_files(run)
     for args in (["train", "--resume", "--actors", "1"], ["train", "--serial", "--resume"],
                  ["learner", "up", "--run", "done", "--resume"], ["learner", "up", "--run", "done", "--resume-if-any"]):
         proc = navctl(*args, "--out", str(run))
         assert proc.returncode == 0, (args, proc.stderr)
         assert re.search(r"is at its budget: \d+ of 120 env steps trained, nothing to do", proc.stdout), \
             (args, proc.stdout)
-        assert files() == before, args
+        assert folder_files(run) == before, args
     proc = navctl("train", "--serial", "--resume", "--steps", "160", "--out", str(run))
     assert proc.returncode == 0, proc.stderr
     assert runfolder.trained_steps(run) >= 160
@@ -443,10 +445,7 @@ def test_a_resumed_run_keeps_its_algorithm_preset_variant_scenes_and_seed(tmp_pa
     proc = navctl("train", "--serial", *start, "--steps", "90", "--out", str(run))
     assert proc.returncode == 0, proc.stderr
 
-    def files() -> dict[str, bytes]:
-        return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
-
-    before = files()
+    before = folder_files(run)
     for flag, value, says in (("--algo", "sac", "trains drq: --resume keeps its algorithm (--algo sac refused)"),
                               ("--variant", "paper", "trains with the fast variant: --resume keeps it (--variant "
                                                      "paper refused, it would change aug_queries, aug_targets"),
@@ -457,7 +456,7 @@ def test_a_resumed_run_keeps_its_algorithm_preset_variant_scenes_and_seed(tmp_pa
                                                  else [])):   # both read the same refusals: two of them suffice
             refused = navctl(*command, "--resume", "--steps", "200", "--out", str(run), flag, value)
             assert refused.returncode == 2 and says in refused.stderr, (command, flag, refused.stderr)
-            assert files() == before, (command, flag)
+            assert folder_files(run) == before, (command, flag)
     proc = navctl("train", "--serial", "--resume", *start, "--steps", "120", "--out", str(run))
     assert proc.returncode == 0, proc.stderr
     assert "train drq on open (custom preset, fast variant" in proc.stdout, proc.stdout
