@@ -75,7 +75,7 @@ def ingestion(height: int, width: int, messages: int = 400) -> dict[str, Any]:
     endpoint, run = free_tcp_endpoint(), "bench-ingest"
     with tempfile.TemporaryDirectory() as out:
         learner = Learner(cfg, LearnerOptions(run=run, out=Path(out), listen=[endpoint], status_every_s=0.02,
-                                              log_every_s=1e9, final_eval_wait_s=0), log=lambda m: None)
+                                              log_every_s=1e9, final_eval_wait_s=0), "A", log=lambda m: None)
         ctx = mp.get_context("spawn")
         ready = ctx.Event()
         proc = ctx.Process(target=_publisher, args=(endpoint, run, height, width, messages, ready))
@@ -176,7 +176,7 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float,
     endpoint, run = free_tcp_endpoint(), f"bench-system-{actors}"
     with tempfile.TemporaryDirectory() as out:
         learner = Learner(cfg, LearnerOptions(run=run, out=Path(out), listen=[endpoint], log_every_s=1e9,
-                                              final_eval_wait_s=0), log=lambda m: None)
+                                              final_eval_wait_s=0), env, log=lambda m: None)
         sup = Supervisor(actor_specs(run, [env], actors, 0, [endpoint], None, evaluators=False), lambda m: None)
         sup_stop = threading.Event()
         threading.Thread(target=sup.run, args=(sup_stop,), daemon=True).start()

@@ -83,10 +83,10 @@ class LearnerOptions:
 
 
 class Learner:
-    def __init__(self, cfg: TrainConfig, opts: LearnerOptions, env: str = "?", seed: int = 0,
+    def __init__(self, cfg: TrainConfig, opts: LearnerOptions, env: str, seed: int = 0,
                  log: Callable[[str], None] = print):
         self.opts, self.log = opts, log
-        self.scenes = scene_list(env) if env != "?" else []
+        self.scenes = scene_list(env)
         out = Path(opts.out)
         if not opts.resume and runfolder.holds_run(out):
             raise runfolder.RunError(f"{out} already holds a run: pass --resume or another --out")
@@ -177,7 +177,7 @@ class Learner:
             sender = self.actor_stats.get(r.actor)
             if sender is None or sender.role != "eval" or sender.env != r.env:
                 raise P.ProtocolError(f"eval: {r.actor} has not said it evaluates {r.env}", reason="eval")
-            if not self._flies(r.env):
+            if r.env not in self.scenes:
                 raise P.ProtocolError(f"eval: scene {r.env!r} is not one of this run's", reason="eval")
             if r.step > self.algo.counters.env_steps or r.version > self.algo.counters.version:
                 raise P.ProtocolError(f"eval: step {r.step} / v{r.version} is ahead of this learner",
@@ -270,10 +270,6 @@ class Learner:
         c = self.algo.counters
         return sum(c.sub_updates) - int(self.start_sub.sum()), c.env_steps - self.start_steps
 
-    def _flies(self, env: str) -> bool:
-        """The run flies this scene (any, where its scenes are unknown)."""
-        return not self.scenes or env in self.scenes
-
     def _evaluated_scenes(self) -> set[str]:
         """The scenes whose evaluation at the budget the learner waits for before
         it stops: those of the evaluators seen, and with local actors (one
@@ -282,7 +278,7 @@ class Learner:
         must not end the run before the others' last point is on its curve.
         An evaluator of a scene the run does not fly is not awaited: its
         reports are refused."""
-        seen = {s.env for s in self.actor_stats.values() if s.role == "eval" and self._flies(s.env)}
+        seen = {s.env for s in self.actor_stats.values() if s.role == "eval" and s.env in self.scenes}
         return seen | set(self.scenes) if self.opts.expect_evaluator else seen
 
     def status(self, updates_per_s: float, ingest_per_s: float) -> P.LearnerStatus:
@@ -352,7 +348,7 @@ class Learner:
             t.start()
         where = ([f"listening on {', '.join(opts.listen)}"] if opts.listen else []) + \
             ([f"connected to {', '.join(opts.connect)}"] if opts.connect else [])
-        self.log(f"learner of run {opts.run!r} ({self.cfg.algo.name} on {','.join(self.scenes) or 'any scene'}) up, "
+        self.log(f"learner of run {opts.run!r} ({self.cfg.algo.name} on {','.join(self.scenes)}) up, "
                  + (", ".join(where) or "on its config's bus"))
         t_last = t_ckpt = time.monotonic()
         u_last, s_last = sum(c.sub_updates), c.env_steps

@@ -64,3 +64,31 @@ def test_a_training_run_without_figures_is_named_never_a_measured_zero(tmp_path)
     assert "no rates within 1 min" in training_record(quiet, 1, tmp_path / "log")["problem"]
     measured = {**quiet, "last_progress": {"env_steps_per_s": 41.5, "updates_per_s": 10.2, "actors": 1, "step": 900}}
     assert "problem" not in training_record(measured, 1, tmp_path / "log")
+
+
+def test_the_system_bench_trains_a_learner_with_actors_and_times_an_idle_one(tmp_path):
+    """A learner and an actor process on loopback, trained for a few seconds,
+    then one actor beside an idle learner: every figure is measured, none a
+    zero. (The learner used to refuse to start: it had no scene to record.)"""
+    out = tmp_path / "system.json"
+    proc = navctl("bench", "system", "--actors", "1", "--seconds", "8", "--set", "seed_steps=50", *TINY_SETS,
+                  "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    (row,) = doc["training"]
+    assert row["actors"] == 1 and row["variant"] == "paper" and row["learner_threads"] == 1
+    assert row["env_steps_per_s"] > 0 and row["updates_per_s"] > 0 and row["actor_reported_steps_per_s"] > 0
+    assert doc["idle_learner_actor_steps_per_s"] > 0 and doc["bare_env_steps_per_s"] > 0
+    assert "1 actor(s), learner on 1 thread(s), paper variant" in proc.stdout
+
+
+def test_the_transport_bench_ingests_every_batch_and_times_the_weights(tmp_path):
+    out = tmp_path / "transport.json"
+    proc = navctl("bench", "transport", "--actors", "1", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    assert [r["frames"] for r in doc["ingestion"]] == ["36x64", "144x256"]
+    assert all(r["inserted"] == r["transitions"] > 0 and r["lost_batches"] == 0 and r["transitions_per_s"] > 0
+               for r in doc["ingestion"])
+    assert [(r["preset"], r["actors"]) for r in doc["broadcast"]] == [("cpu", 1), ("paper", 1)]
+    assert all(0 < r["latency_ms_median"] <= r["latency_ms_max"] for r in doc["broadcast"])
