@@ -168,10 +168,11 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float,
     import torch
 
     from navctl.actors.supervisor import Supervisor, actor_specs
-    from navctl.common.threads import decide
+    from navctl.common.threads import decide, learner_update_threads
     from navctl.learner.service import Learner, LearnerOptions
 
-    threads = decide("learner", others=actors, requested=threads).torch_threads   # as `train --actors N` decides
+    threads = decide("learner", others=actors, requested=threads,   # as `train --actors N` decides
+                     update_threads=learner_update_threads(cfg.algo.hierarchical)).torch_threads
     torch.set_num_threads(threads)
     endpoint, run = free_tcp_endpoint(), f"bench-system-{actors}"
     with tempfile.TemporaryDirectory() as out:
@@ -179,7 +180,8 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float,
                                               final_eval_wait_s=0), env, log=lambda m: None)
         sup = Supervisor(actor_specs(run, [env], actors, 0, [endpoint], None, evaluators=False), lambda m: None)
         sup_stop = threading.Event()
-        threading.Thread(target=sup.run, args=(sup_stop,), daemon=True).start()
+        supervisor = threading.Thread(target=sup.run, args=(sup_stop,), daemon=True)
+        supervisor.start()
         marks: list[tuple[float, int, int, float, float]] = []
 
         def sample() -> None:
@@ -193,8 +195,11 @@ def _system_run(cfg: TrainConfig, env: str, actors: int, seconds: float,
 
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
-        learner.run(stop=lambda: not sampler.is_alive())
-        sup_stop.set()
+        try:
+            learner.run(stop=lambda: not sampler.is_alive())
+        finally:  # a learner that fails must not leave its actors flying (and this process waiting on them)
+            sup_stop.set()
+            supervisor.join(timeout=60)
     begin, end = marks[len(marks) // 3], marks[-1]
     dt = end[0] - begin[0]
     return {"actors": actors, "learner_threads": threads, "variant": variant_of(cfg), "replay_ratio": cfg.replay_ratio,

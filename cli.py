@@ -20,7 +20,7 @@ from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, JsonOpt, OutOpt, PresetOpt
                            bounded, check_device, command_group, diverged, fail, give_result, or_fail, parse_sets,
                            run_config, say_error, scenes, stop_if_trained, stop_on_signals, torch_threads)
 from navctl.common.sim import commands as sim
-from navctl.common.threads import busy_beside_learner
+from navctl.common.threads import busy_beside_learner, learner_update_threads
 from navctl.common.wire import commands as wire
 from navctl.deploy import commands as deploy
 from navctl.learner import commands as learner
@@ -92,7 +92,11 @@ def train(algo: Optional[str] = AlgoOpt,
                + (", progress rewarded along the free path" if cfg.progress_reward == "path" else "")
                + f") for {cfg.total_steps} steps -> {out}"
                + ("" if serial else f" with {actors} actor process(es)"))
-    torch_threads("serial" if serial else "learner", 0 if serial else busy_beside_learner(actors, len(set(envs))), threads)
+    if serial:
+        torch_threads("serial", 0, threads)
+    else:
+        torch_threads("learner", busy_beside_learner(actors, len(set(envs))), threads,
+                      learner_update_threads(cfg.algo.hierarchical))
     check_device(device)
     try:
         runfolder.claim(out)   # the last check: nothing is written before it
@@ -148,8 +152,12 @@ def bench_system(env: str = typer.Option("A", "--env"), actors: str = typer.Opti
         fail(str(e))
     torch_threads("bench system", max(counts), threads)   # each run sets its learner's own count, as train would
     from navctl.bus_bench import bench_system as run
+    from navctl.learner.core import TrainingDiverged
 
-    report = run(env, counts, seconds, variant, threads, overrides)
+    try:
+        report = run(env, counts, seconds, variant, threads, overrides)
+    except TrainingDiverged as e:
+        diverged(e)
 
     def summary() -> None:
         for r in report["training"]:

@@ -223,12 +223,12 @@ def stop_if_trained(cfg: TrainConfig, out: Path, resume: bool) -> None:
         raise typer.Exit(0)
 
 
-def torch_threads(role: str, others: int, requested: Optional[int]):
+def torch_threads(role: str, others: int, requested: Optional[int], update_threads: int = 1):
     """This process's torch threads (navctl.common.threads), decided and
     applied before torch is imported, and said on the first line."""
     from navctl.common.threads import start
 
-    return start(role, others, requested, typer.echo)
+    return start(role, others, requested, typer.echo, update_threads)
 
 
 def check_device(name: str) -> str:

@@ -238,7 +238,8 @@ class Launcher:
 
     actors: int = 2
     episodes: int = TEST_EPISODES      # final test episodes per scene
-    threads: int | None = None         # the learner's torch threads (None: train's default)
+    threads: int | None = None         # every learner's torch threads per update thread (None: train's default)
+    share: int | None = None           # with several jobs: each learner's cores, split between its update threads
     stop: threading.Event = field(default_factory=threading.Event)
 
     def __call__(self, *args: str, log_file: Path | None = None) -> int:
@@ -279,7 +280,8 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
     if spec.trains and state["steps"] < budget:
         how = PROTOCOLS[spec.protocol]
         start = ["--resume"] if state["steps"] > 0 else how.new_run(spec)
-        threads = [] if launch.threads is None else ["--threads", str(launch.threads)]
+        n = launch.threads if launch.share is None else _learner_threads(launch.share, spec, how)
+        threads = [] if n is None else ["--threads", str(n)]
         log(f"{spec.name}: training from {state['steps']} to {budget} env steps")
         rc = launch("train", *start, *how.mode(spec, launch.actors), "--steps", str(budget), *threads,
                     "--out", str(folder), log_file=log_file)
@@ -301,6 +303,16 @@ def run_one(root: Path, spec: RunSpec, budget: int, launch: Launcher, log=print,
     return True
 
 
+def _learner_threads(share: int, spec: RunSpec, how: Protocol) -> int:
+    """`--threads` for a run whose learner has `share` torch threads: split
+    between its update threads where it updates the master beside the
+    sub-policies (navctl.common.threads), at least 1."""
+    from navctl.common.threads import learner_update_threads
+
+    hierarchical = config.switches_from(spec.algo).hierarchical and not how.serial
+    return max(1, share // learner_update_threads(hierarchical))
+
+
 def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, jobs: int = 1, log=print) -> bool:
     """The runs in the order given, `jobs` at a time. With one job a run's
     output is this process's; with several, each run (its own learner and
@@ -314,7 +326,7 @@ def run_all(root: Path, specs: list[RunSpec], budget: int, launch: Launcher, job
 
         serial = all(PROTOCOLS[s.protocol].serial for s in specs)   # no actors or evaluator beside a serial run
         busy = 0 if serial else jobs * (launch.actors + 1)
-        launch = replace(launch, threads=max(1, (available_cores() - busy) // jobs))
+        launch = replace(launch, share=max(1, (available_cores() - busy) // jobs))
     pending: "queue.Queue[RunSpec]" = queue.Queue()
     for spec in specs:
         pending.put(spec)

@@ -17,6 +17,10 @@ the answer before torch is imported and prints `ThreadPlan.line()`.
   ran 25x slower than on one. Not the load average, which lags by a
   minute: a run stopped and resumed at once read the stopped run's load
   and took one thread on two idle cores for hours;
+- a process with several threads that run torch at once (the distributed
+  learner of a hierarchical run updates its master beside its sub-policies)
+  splits those cores between them, so its OpenMP teams together never
+  outnumber the cores;
 - where the process shares cores (others, or more threads than cores asked
   for), OpenMP waits passively (OMP_WAIT_POLICY=PASSIVE): a waiting thread
   sleeps instead of burning the core an actor needs;
@@ -118,27 +122,30 @@ class ThreadPlan:
     torch_threads: int
     requested: bool    # --threads gave the count
     elsewhere: int = 0  # cores' worth of work already running on its cores
+    update_threads: int = 1  # its threads that run torch at once, each with torch_threads
 
     @property
     def shared(self) -> bool:
         """Whether the cores are shared, so OpenMP must not spin."""
-        return self.others + self.elsewhere > 0 or self.torch_threads > self.cores
+        return self.others + self.elsewhere > 0 or self.torch_threads * self.update_threads > self.cores
 
     def line(self) -> str:
         load = f" and {self.elsewhere} busy elsewhere" if self.elsewhere else ""
+        split = f", shared by {self.update_threads} update threads" if self.update_threads > 1 else ""
         why = "--threads" if self.requested else \
-            f"{self.cores} core(s) less {self.others} busy process(es) beside it{load}, at least 1"
+            f"{self.cores} core(s) less {self.others} busy process(es) beside it{load}{split}, at least 1"
+        each = f" for each of its {self.update_threads} update threads" if self.update_threads > 1 else ""
         wait = "passive (cores shared)" if self.shared else "active (cores to itself)"
-        return f"{self.role}: {self.torch_threads} torch thread(s) ({why}); OpenMP wait {wait}"
+        return f"{self.role}: {self.torch_threads} torch thread(s){each} ({why}); OpenMP wait {wait}"
 
 
 def decide(role: str, others: int = 0, requested: int | None = None, cores: int | None = None,
-           elsewhere: int | None = None) -> ThreadPlan:
+           elsewhere: int | None = None, update_threads: int = 1) -> ThreadPlan:
     """`elsewhere` defaults to what the cores are busy with now (`busy_elsewhere`)."""
     cores = available_cores() if cores is None else cores
     elsewhere = busy_elsewhere() if elsewhere is None else elsewhere
-    threads = requested if requested is not None else max(1, cores - others - elsewhere)
-    return ThreadPlan(role, cores, others, threads, requested is not None, elsewhere)
+    threads = requested if requested is not None else max(1, (cores - others - elsewhere) // update_threads)
+    return ThreadPlan(role, cores, others, threads, requested is not None, elsewhere, update_threads)
 
 
 def apply(plan: ThreadPlan) -> ThreadPlan:
@@ -168,10 +175,10 @@ def keep_freed_memory() -> bool:
                ((_M_MMAP_THRESHOLD, _MMAP_BYTES), (_M_TRIM_THRESHOLD, _KEEP_BYTES), (_M_TOP_PAD, 64 << 20)))
 
 
-def start(role: str, others: int, requested: int | None, say=print) -> ThreadPlan:
+def start(role: str, others: int, requested: int | None, say=print, update_threads: int = 1) -> ThreadPlan:
     """Decide and apply this process's torch threads before torch is
     imported, and say so: the first line every torch command prints."""
-    plan = apply(decide(role, others, requested))
+    plan = apply(decide(role, others, requested, update_threads=update_threads))
     say(plan.line())
     return plan
 
@@ -180,3 +187,10 @@ def busy_beside_learner(actors: int, scenes: int) -> int:
     """The busy processes `navctl train` starts beside its learner: the
     actors and one evaluation actor per scene (what its threads leave room for)."""
     return actors + scenes
+
+
+def learner_update_threads(hierarchical: bool) -> int:
+    """The distributed learner's threads that run torch at once: the
+    sub-policies' trainer, and in a hierarchical run the master's beside it
+    (navctl.learner.service)."""
+    return 2 if hierarchical else 1

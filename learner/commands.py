@@ -15,7 +15,7 @@ from navctl.clikit import (MAX_LOCAL_ACTORS, AlgoOpt, ConnectOpt, EnvOpt, Insecu
                            bounded, check_device, diverged, fail, give_evaluation, give_result, make_env, or_fail,
                            parse_sets, progress, run_config, say_error, scenes, stop_if_trained, stop_on_signals,
                            torch_threads)
-from navctl.common.threads import busy_beside_learner
+from navctl.common.threads import busy_beside_learner, learner_update_threads
 
 
 def learner_up(run: str = RunOpt, algo: Optional[str] = AlgoOpt, preset: Optional[str] = PresetOpt,
@@ -63,7 +63,7 @@ def learner_up(run: str = RunOpt, algo: Optional[str] = AlgoOpt, preset: Optiona
     cfg = run_config(algo, preset, steps, sets, resume, out, variant)
     stop_if_trained(cfg, out, resume)
     scenes(env)
-    torch_threads("learner", local_actors, threads)
+    torch_threads("learner", local_actors, threads, learner_update_threads(cfg.algo.hierarchical))
     check_device(device)
     stop = stop_on_signals()
     if not (listen or connect or zenoh_config):

@@ -1,8 +1,13 @@
 """The whole learning state of a run: M sub-learners, the master learner, the
 replay and the counters, with checkpoint save/load. The serial loop and the
 distributed learner both drive this object; in the distributed learner one
-thread inserts while another updates, so replay access goes through `lock`
-(held for inserting and sampling, not for the gradient step).
+thread inserts, one updates the sub-policies and one the master, so replay
+access goes through `lock` (held for inserting, sampling and saving the
+replay, not for the gradient step), and whatever reads the master's
+parameters from another thread (`finite`, `save`, the learner's weights)
+holds `master_lock`, which each master update holds: torch's in-place CPU
+ops let a concurrent reader see values that are neither the old nor the new
+ones, non-finite ones among them.
 
 An update whose loss or gradient is not finite or explodes is skipped
 (`updates.BadUpdate`) and counted in `skipped`; `MAX_BAD_STREAK` of them in
@@ -53,6 +58,8 @@ class HTARADrQ:
         self.gen = torch.Generator(device="cpu").manual_seed(seed)
         self.counters = Counters(sub_updates=[0] * cfg.effective_m)
         self.lock = threading.Lock()
+        self.master_lock = threading.RLock()
+        self._tally = threading.Lock()  # skipped and bad_streak, counted by both update threads
         self.skipped = 0        # updates skipped (BadUpdate) in this process
         self.bad_streak = 0
 
@@ -106,33 +113,38 @@ class HTARADrQ:
         try:
             out = update()
         except BadUpdate as e:
-            self.skipped += 1
-            self.bad_streak += 1
-            if self.bad_streak >= MAX_BAD_STREAK:
+            with self._tally:
+                self.skipped += 1
+                self.bad_streak += 1
+                streak = self.bad_streak
+            if streak >= MAX_BAD_STREAK:
                 raise TrainingDiverged(
-                    f"{self.bad_streak} updates in a row skipped (latest: {what}, {e}): the replay holds data "
+                    f"{streak} updates in a row skipped (latest: {what}, {e}): the replay holds data "
                     "these networks cannot learn from; the last checkpoint holds the last good weights") from None
             return None
-        self.bad_streak = 0
+        with self._tally:
+            self.bad_streak = 0
         return out
 
     def finite(self) -> bool:
         """Every parameter of every network is finite."""
         modules, _ = self._named()
-        return all(bool(torch.isfinite(t).all()) for m in modules.values() for t in m.state_dict().values()
-                   if t.is_floating_point())
+        with self.master_lock:
+            return all(bool(torch.isfinite(t).all()) for m in modules.values() for t in m.state_dict().values()
+                       if t.is_floating_point())
 
     def update_master(self, times: int) -> dict[str, float] | None:
         if self.master is None or not self.replay.ready(self.replay.master, self.cfg.batch_size):
             return None
         out: dict[str, float] = {}
         for _ in range(times):
-            with self.lock:
-                batch = self.replay.sample(self.replay.master, self.cfg.batch_size, self.rng, self.device)
-            done = self._guarded(lambda: self.master.update(batch, self.gen), "master")
-            if done is not None:
-                out = done
-                self.counters.master_updates += 1
+            with self.master_lock:  # a checkpoint reads the generators too
+                with self.lock:
+                    batch = self.replay.sample(self.replay.master, self.cfg.batch_size, self.rng, self.device)
+                done = self._guarded(lambda: self.master.update(batch, self.gen), "master")
+                if done is not None:
+                    out = done
+                    self.counters.master_updates += 1
         return out or None
 
     # -- checkpoints -------------------------------------------------------------
@@ -151,16 +163,23 @@ class HTARADrQ:
         return modules, optims
 
     def save(self, run: Path, extra: dict[str, Any]) -> Path:
-        if not self.finite():
-            raise TrainingDiverged("the weights are not finite: not checkpointed (the last checkpoint stays)")
-        modules, optims = self._named()
-        state = {"counters": asdict(self.counters), "epsilon": self.epsilon(),
-                 "rng": self.rng.bit_generator.state, "torch_gen": self.gen.get_state().tolist(),
-                 "torch_rng": torch.get_rng_state().tolist(),
-                 "updates": [s.updates for s in self.subs],
-                 "master_net_updates": self.master.updates if self.master else 0, **extra}
-        return checkpoint.save(Path(run), self.counters.env_steps, modules, optims, state, self.cfg,
-                               large={REPLAY_FILE: self.replay.save})
+        """A checkpoint of everything, called between two sub-policy updates;
+        the master's and the inserter's threads wait while it is written."""
+        with self.master_lock:
+            if not self.finite():
+                raise TrainingDiverged("the weights are not finite: not checkpointed (the last checkpoint stays)")
+            modules, optims = self._named()
+            state = {"counters": asdict(self.counters), "epsilon": self.epsilon(),
+                     "rng": self.rng.bit_generator.state, "torch_gen": self.gen.get_state().tolist(),
+                     "torch_rng": torch.get_rng_state().tolist(),
+                     "updates": [s.updates for s in self.subs],
+                     "master_net_updates": self.master.updates if self.master else 0, **extra}
+            return checkpoint.save(Path(run), self.counters.env_steps, modules, optims, state, self.cfg,
+                                   large={REPLAY_FILE: self._save_replay})
+
+    def _save_replay(self, path: Path) -> None:
+        with self.lock:  # an insert while the arrays are written would leave them out of step
+            self.replay.save(path)
 
     def load(self, path: Path, with_optimizers: bool = True) -> dict[str, Any]:
         """Networks, optimisers, counters, RNG states and, where the checkpoint

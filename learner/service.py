@@ -14,14 +14,22 @@ Threads, and why each exists:
   versions, the table of actors), waiting while inserts are ahead of the
   samples-per-insert limiter. Whatever one batch holds, the inserter counts
   its refusal and goes on.
-- The trainer runs the HTARADrQ updates of navctl.learner.core: one update of
-  the sub-policy furthest behind its share of the inserted transitions
-  (`HTARADrQ.update_order`; serial Algorithm 1 updates the one that acted,
-  which comes to the same proportion), 30 master updates per finished episode, and it publishes
-  weights every `publish_every` updates. Checkpoints are written by this
-  thread too, between two updates, so they never hold a torn optimiser step.
-  Updates with a non-finite loss are skipped (navctl.learner.core); weights
-  that are not finite are neither published nor checkpointed.
+- The trainer runs the sub-policies' updates of navctl.learner.core: one
+  update of the sub-policy furthest behind its share of the inserted
+  transitions (`HTARADrQ.update_order`; serial Algorithm 1 updates the one
+  that acted, which comes to the same proportion), and it publishes weights
+  every `publish_every` updates. Checkpoints are written by this thread too,
+  between two updates, so they never hold a torn optimiser step. Updates with
+  a non-finite loss are skipped (navctl.learner.core); weights that are not
+  finite are neither published nor checkpointed.
+- The master's trainer (hierarchical runs) makes the master's updates as they
+  fall due (Table I's 30 per finished episode, or `master_ratio` per
+  decision), beside the sub-policies' rather than between them: at a replay
+  ratio below 1 the master's updates are a large share of the arithmetic and
+  the trainer alone held the whole run to one core while the actors waited
+  (docs/performance.md, "Learner speed"). The two networks share nothing but
+  the replay; `HTARADrQ.master_lock` keeps the weights and checkpoints from
+  reading the master's parameters while a step changes them.
 - The main thread publishes `LearnerStatus` every second (it carries the
   actors' flow control: `insert_credit`, and the master's epsilon), writes
   progress and metrics, asks for checkpoints, and handles the stop.
@@ -227,8 +235,8 @@ class Learner:
                 self.lag_ema = 0.95 * self.lag_ema + 0.05 * (c.version - msg.policy_version)
 
     def _trainer(self) -> None:
-        c, algo, cfg = self.algo.counters, self.algo, self.cfg
-        last_published, master_done = -1, 0
+        c, algo = self.algo.counters, self.algo
+        last_published = -1
         while not self.stop.is_set():
             if self.want_checkpoint.is_set():
                 self._save()
@@ -239,24 +247,29 @@ class Learner:
                     if algo.update_sub(int(k)) is not None:
                         did = True
                         break
-            owed = cfg.master_owed(self.learning_episode_ends, self.learning_segments) - master_done
-            if owed >= 1 and algo.update_master(1) is not None:
-                master_done += 1
-                did = True
             if c.version - last_published >= self.opts.publish_every:
                 self.publish_weights()
                 last_published = c.version
             if not did:
                 time.sleep(0.002)
 
+    def _master_trainer(self) -> None:
+        cfg, algo, done = self.cfg, self.algo, 0
+        while not self.stop.is_set():
+            owed = cfg.master_owed(self.learning_episode_ends, self.learning_segments) - done
+            if owed >= 1 and algo.update_master(1) is not None:
+                done += 1
+            else:
+                time.sleep(0.002)
+
     def publish_weights(self) -> None:
         c = self.algo.counters
-        if not self.algo.finite():
-            raise TrainingDiverged(f"the weights at v{c.version} are not finite: not published")
-        agent = self.algo.make_agent(0)
+        with self.algo.master_lock:
+            if not self.algo.finite():
+                raise TrainingDiverged(f"the weights at v{c.version} are not finite: not published")
+            blob = self.algo.make_agent(0).weights_blob()
         self.weights_msg = P.encode(P.Weights(learner=self.incarnation, version=c.version, algo=self.cfg.algo.name,
-                                              config=self.config_json, tensors=agent.weights_blob(),
-                                              scenes=",".join(self.scenes)))
+                                              config=self.config_json, tensors=blob, scenes=",".join(self.scenes)))
         self.weights_pub.put(self.weights_msg)
 
     def _save(self) -> None:
@@ -342,8 +355,8 @@ class Learner:
                  session.declare_queryable(self.keys.weights, self._on_weights_query)]
         self.publish_weights()
         token = session.liveliness().declare_token(self.keys.alive_learner)
-        threads = [threading.Thread(target=self._guard(f), name=f.__name__, daemon=True)
-                   for f in (self._inserter, self._trainer)]
+        workers = (self._inserter, self._trainer) + ((self._master_trainer,) if self.algo.master else ())
+        threads = [threading.Thread(target=self._guard(f), name=f.__name__, daemon=True) for f in workers]
         for t in threads:
             t.start()
         where = ([f"listening on {', '.join(opts.listen)}"] if opts.listen else []) + \

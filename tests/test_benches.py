@@ -69,7 +69,8 @@ def test_a_training_run_without_figures_is_named_never_a_measured_zero(tmp_path)
 def test_the_system_bench_trains_a_learner_with_actors_and_times_an_idle_one(tmp_path):
     """A learner and an actor process on loopback, trained for a few seconds,
     then one actor beside an idle learner: every figure is measured, none a
-    zero. (The learner used to refuse to start: it had no scene to record.)"""
+    zero. (The learner used to refuse to start: it had no scene to record.)
+    A learner whose training diverges ends the bench with one line."""
     out = tmp_path / "system.json"
     proc = navctl("bench", "system", "--actors", "1", "--seconds", "8", "--set", "seed_steps=50", *TINY_SETS,
                   "--out", str(out))
@@ -80,6 +81,11 @@ def test_the_system_bench_trains_a_learner_with_actors_and_times_an_idle_one(tmp
     assert row["env_steps_per_s"] > 0 and row["updates_per_s"] > 0 and row["actor_reported_steps_per_s"] > 0
     assert doc["idle_learner_actor_steps_per_s"] > 0 and doc["bare_env_steps_per_s"] > 0
     assert "1 actor(s), learner on 1 thread(s), paper variant" in proc.stdout
+    # a learner that cannot learn stops the bench, its actors with it (they used to keep it waiting forever)
+    proc = navctl("bench", "system", "--actors", "1", "--seconds", "60", "--set", "seed_steps=50",
+                  "--set", "lr_sub=1e30", *TINY_SETS, timeout=240)
+    assert proc.returncode == 1 and "training stopped: 100 updates in a row skipped" in proc.stderr
+    assert "Traceback" not in proc.stderr
 
 
 def test_the_transport_bench_ingests_every_batch_and_times_the_weights(tmp_path):

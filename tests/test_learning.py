@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import math
 import re
+import threading
+import time
 
 import numpy as np
 import pytest
 import torch
 
+from navctl.common.algorithm import checkpoint
 from navctl.common.algorithm.acting import Acting
 from navctl.common.algorithm.agent import Agent, to_u8
 from navctl.common.algorithm.config import ALGOS, TABLE_III, Switches, TrainConfig, preset, switches_from
@@ -418,3 +422,41 @@ def test_a_shared_sub_replay_shares_the_updates_out_evenly():
     assert list(shared.update_order(inserted, done)) == [2, 1, 0]
     shared.counters.sub_updates = [4, 2, 3]
     assert own.sub_for_update(0) == 0 and shared.sub_for_update(0) == 1
+
+
+def test_what_reads_the_masters_parameters_waits_for_its_update_in_flight(tmp_path):
+    """The distributed learner updates the master on a thread of its own; the
+    weights it publishes and its checkpoints read the master's parameters
+    from another thread, and torch's in-place CPU ops let a concurrent
+    reader see values that are neither the old nor the new ones (non-finite
+    ones among them). So `finite` and `save` wait for an update in flight."""
+    from navctl.common import runfolder
+    from navctl.learner.bench import fill_random
+
+    cfg = tiny()
+    algo = HTARADrQ(cfg, seed=0)
+    fill_random(algo, np.random.default_rng(0), per_ring=2 * cfg.batch_size)
+    runfolder.create(tmp_path / "run", cfg, "open", 0, "serial")
+    inside, release, real = threading.Event(), threading.Event(), algo.master.update
+
+    def held_update(batch, gen):  # an update that stops inside until released
+        inside.set()
+        assert release.wait(30)
+        return real(batch, gen)
+
+    algo.master.update = held_update
+    updater = threading.Thread(target=algo.update_master, args=(1,))
+    updater.start()
+    assert inside.wait(30)
+    readers = [threading.Thread(target=algo.finite), threading.Thread(target=algo.save, args=(tmp_path / "run", {}))]
+    for r in readers:
+        r.start()
+    time.sleep(0.5)
+    assert all(r.is_alive() for r in readers) and algo.counters.master_updates == 0   # both wait
+    release.set()
+    for t in (updater, *readers):
+        t.join(30)
+        assert not t.is_alive()
+    assert algo.counters.master_updates == 1
+    saved = json.loads((checkpoint.resolve(tmp_path / "run") / "state.json").read_text())
+    assert saved["state"]["counters"]["master_updates"] == 1   # the checkpoint holds the update it waited for

@@ -26,6 +26,32 @@ def test_threads_are_the_cores_left_after_the_busy_processes():
     assert line.startswith("learner: 1 torch thread(s)") and "passive" in line
 
 
+def test_a_learner_updating_its_master_beside_its_sub_policies_splits_the_cores_between_them():
+    """A hierarchical run's learner runs torch on two threads at once: their
+    two OpenMP teams together never outnumber the cores."""
+    from navctl.common.algorithm.config import preset
+    from navctl.experiment import PROTOCOLS, RunSpec, _learner_threads
+
+    alone = decide("learner", others=0, cores=16, elsewhere=0, update_threads=2)
+    assert alone.torch_threads == 8 and not alone.shared
+    assert alone.line() == ("learner: 8 torch thread(s) for each of its 2 update threads (16 core(s) less 0 busy "
+                            "process(es) beside it, shared by 2 update threads, at least 1); OpenMP wait active "
+                            "(cores to itself)")
+    main_job = decide("learner", others=3, cores=2, elsewhere=0, update_threads=2)
+    assert main_job.torch_threads == 1 and main_job.shared
+    asked = decide("learner", requested=3, cores=4, elsewhere=0, update_threads=2)
+    assert asked.torch_threads == 3 and asked.shared and "3 torch thread(s) for each of its 2 update threads (--threads)" \
+        in asked.line()
+    assert threads.learner_update_threads(preset("cpu", "htaradrq").algo.hierarchical) == 2
+    assert threads.learner_update_threads(preset("cpu", "drq").algo.hierarchical) == 1
+    # `experiment run --jobs`: a learner's share of the cores, split where it has two update threads
+    paper, hard = PROTOCOLS["paper"], PROTOCOLS["hard"]
+    assert _learner_threads(6, RunSpec("h", "htaradrq", "A", 0, "main"), paper) == 3
+    assert _learner_threads(1, RunSpec("h", "htaradrq", "A", 0, "main"), paper) == 1
+    assert _learner_threads(6, RunSpec("d", "drq", "A", 0, "main"), paper) == 6
+    assert _learner_threads(6, RunSpec("h", "htaradrq", "B-hard", 0, "main", protocol="hard"), hard) == 6  # serial
+
+
 def test_a_machine_busy_with_other_work_leaves_fewer_threads_that_do_not_spin(monkeypatch):
     """Work this process did not start counts too: two spinning threads
     beside three other busy processes ran 25x slower."""
