@@ -198,10 +198,11 @@ def test_readme_main_job_runs_as_make_run_would(tmp_path):
     proc = subprocess.run(first, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "with 2 actor process(es)" in proc.stdout and "checkpoint at step" in proc.stdout
-    # the learner leaves the 2 actors and the evaluator their cores
+    # the learner leaves the 2 actors and the evaluator their cores, and splits the rest
+    # between its sub-policies' and its master's update threads
     plan = decide("learner", others=3, elsewhere=0)
-    assert re.search(rf"learner: \d+ torch thread\(s\) \({plan.cores} core\(s\) less 3 busy process\(es\) beside it",
-                     proc.stdout) and "replay ratio 0.25" in proc.stdout
+    assert re.search(rf"learner: \d+ torch thread\(s\) for each of its 2 update threads \({plan.cores} core\(s\) "
+                     r"less 3 busy process\(es\) beside it", proc.stdout) and "replay ratio 0.25" in proc.stdout
     c = checkpoint.read_state(run)["state"]["counters"]
     assert c["env_steps"] >= 500 and c["episodes"] > 0 and c["master_updates"] > 0
     # the samples-per-insert limiter: a quarter of an update per env step after the
