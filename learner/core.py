@@ -5,9 +5,10 @@ thread inserts, one updates the sub-policies and one the master, so replay
 access goes through `lock` (held for inserting, sampling and saving the
 replay, not for the gradient step), and whatever reads the master's
 parameters from another thread (`finite`, `save`, the learner's weights)
-holds `master_lock`, which each master update holds: torch's in-place CPU
-ops let a concurrent reader see values that are neither the old nor the new
-ones, non-finite ones among them.
+holds `master_lock`, which each master update holds: a copy taken while an
+optimiser step changes the parameters in place mixes old and new values,
+and `torch.isfinite` on a tensor being changed can report non-finite values
+that were never there (docs/performance.md, "The master's update thread").
 
 An update whose loss or gradient is not finite or explodes is skipped
 (`updates.BadUpdate`) and counted in `skipped`; `MAX_BAD_STREAK` of them in

@@ -427,9 +427,10 @@ def test_a_shared_sub_replay_shares_the_updates_out_evenly():
 def test_what_reads_the_masters_parameters_waits_for_its_update_in_flight(tmp_path):
     """The distributed learner updates the master on a thread of its own; the
     weights it publishes and its checkpoints read the master's parameters
-    from another thread, and torch's in-place CPU ops let a concurrent
-    reader see values that are neither the old nor the new ones (non-finite
-    ones among them). So `finite` and `save` wait for an update in flight."""
+    from another thread, and a read during an optimiser step mixes old and
+    new values (`torch.isfinite` on a tensor being changed in place even
+    reports non-finite values that were never there). So `finite` and `save`
+    wait for an update in flight."""
     from navctl.common import runfolder
     from navctl.learner.bench import fill_random
 
